@@ -1,0 +1,3 @@
+from soma_cli.app import main
+
+main()

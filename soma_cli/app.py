@@ -1,0 +1,105 @@
+"""The `soma` entry point: registers the subcommands, global options, and maps errors to exit codes.
+
+Only light modules are imported here, so `soma --help` and tab completion stay fast; commands import
+torch, open3d and cv2 inside their bodies.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+import traceback
+
+import typer
+from typer import exceptions as typer_exceptions
+
+from soma_cli import __version__
+from soma_cli.errors import EXIT_COMPUTE, EXIT_INPUT, EXIT_INTERRUPTED, SomaError
+from soma_cli.runtime import log
+
+# (subcommand, module under soma_cli.commands, function). Order is the order of `soma --help`.
+COMMANDS: list[tuple[str, str, str]] = [
+    ("info", "info", "info"),
+]
+
+app = typer.Typer(
+    name="soma",
+    help="SOMA: from surface observations (ArUco marker-suit captures) to muscle anatomy.\n\n"
+    "Each command writes a store (zarr) or report and prints one JSON manifest line on stdout, so commands "
+    "compose in pipes: soma detect videos/ | soma triangulate | soma filter.",
+    no_args_is_help=True,
+    add_completion=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"soma {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _global_options(
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Print no logs or progress bars (warnings and errors still)."),
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="Print detailed logs on stderr."),
+    debug: bool = typer.Option(False, "--debug", help="Show the full traceback when a command fails."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+) -> None:
+    log.settings.quiet = quiet
+    log.settings.verbose = verbose and not quiet
+    log.settings.debug = debug
+
+
+for _name, _module, _func in COMMANDS:
+    _mod = importlib.import_module(f"soma_cli.commands.{_module}")
+    app.command(_name)(getattr(_mod, _func))
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the CLI and exit with soma's exit codes (0 ok, 1 compute failure, 2 bad input, 130 interrupted)."""
+    args = sys.argv[1:] if argv is None else argv
+    debug = "--debug" in args or os.environ.get("SOMA_DEBUG") == "1"
+    command = typer.main.get_command(app)
+    try:
+        rc = command.main(args=args, prog_name="soma", standalone_mode=False)
+        code = rc if isinstance(rc, int) else 0
+    except SomaError as err:
+        if debug:
+            traceback.print_exc()
+        print(f"soma: error: {err}", file=sys.stderr)
+        code = err.exit_code
+    except typer_exceptions.Abort:
+        print("soma: interrupted", file=sys.stderr)
+        code = EXIT_INTERRUPTED
+    except typer_exceptions.TyperException as err:  # usage errors: typer prints "Usage: ..." + the problem
+        if hasattr(err, "show"):
+            err.show(file=sys.stderr)
+        else:
+            print(f"soma: error: {err.format_message()}", file=sys.stderr)
+        code = EXIT_INPUT
+    except typer_exceptions.Exit as err:
+        code = err.exit_code
+    except KeyboardInterrupt:
+        print("soma: interrupted", file=sys.stderr)
+        code = EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # The reader of our stdout went away (e.g. `| head`): not an error of ours.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        code = 0
+    except Exception as err:  # a bug: one line, the traceback with --debug
+        if debug:
+            traceback.print_exc()
+        print(f"soma: internal error: {type(err).__name__}: {err} (rerun with --debug for the traceback)",
+              file=sys.stderr)
+        code = EXIT_COMPUTE
+    sys.stdout.flush()
+    sys.exit(code)
+
+
+if __name__ == "__main__":
+    main()

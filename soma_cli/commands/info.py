@@ -1,0 +1,100 @@
+"""`soma info`: what is in a store or a BVH file."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from soma_cli.errors import InputError
+from soma_cli.runtime import log
+
+
+def info(
+    target: Path = typer.Argument(..., help="A soma store (.zarr) or a BVH file.", show_default=False),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout instead of text."),
+    positions: Optional[Path] = typer.Option(
+        None, "--positions", metavar="OUT.csv",
+        help="BVH only: write the world position of every joint in every frame to OUT.csv (one row per frame, "
+             "columns JOINT_x, JOINT_y, JOINT_z in file order, in the file's own units)."),
+) -> None:
+    """Describe a store (kind, arrays with shape, dtype, chunks and size on disk, attributes, inputs) or a
+    BVH file (joints, parents, channel orders, frame count and rate)."""
+    if target.suffix.lower() == ".bvh":
+        from soma_cli.formats import bvh
+
+        summary = bvh.describe_bvh(target)
+        if positions is not None:
+            bvh.write_positions_csv(target, positions)
+            summary["positions_csv"] = str(positions)
+        _print(summary, as_json, _bvh_text)
+        return
+    if positions is not None:
+        raise InputError(f"{target}: --positions applies to BVH files only")
+    summary = describe_store(target)
+    _print(summary, as_json, _store_text)
+
+
+def describe_store(path: Path) -> dict:
+    from soma_cli.formats.store import open_store, size_on_disk
+
+    store = open_store(path)
+    arrays = {}
+    for name, arr in sorted(store.group.arrays(), key=lambda kv: kv[0]):
+        arrays[name] = {
+            "shape": list(arr.shape),
+            "dtype": str(arr.dtype),
+            "chunks": list(arr.chunks),
+            "bytes_on_disk": size_on_disk(path / name),
+        }
+    attrs = {k: v for k, v in store.attrs.items() if k not in ("inputs",)}
+    return {"kind": store.kind, "path": str(path), "arrays": arrays, "attrs": attrs,
+            "inputs": store.attrs.get("inputs", []), "bytes_on_disk": size_on_disk(path)}
+
+
+def _print(summary: dict, as_json: bool, text) -> None:
+    if as_json:
+        print(json.dumps(summary))
+    else:
+        print(text(summary))
+
+
+def _human(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return str(n)
+
+
+def _short(value, limit=100) -> str:
+    s = json.dumps(value) if not isinstance(value, str) else value
+    return s if len(s) <= limit else s[: limit - 3] + "..."
+
+
+def _store_text(s: dict) -> str:
+    lines = [f"{s['path']}: {s['kind']} store, {_human(s['bytes_on_disk'])} on disk", "arrays:"]
+    width = max([len(n) for n in s["arrays"]] + [4])
+    for name, a in s["arrays"].items():
+        shape = "x".join(map(str, a["shape"])) or "scalar"
+        chunks = "x".join(map(str, a["chunks"]))
+        lines.append(f"  {name:<{width}}  {shape:>16} {a['dtype']:<8} chunks {chunks:<14} {_human(a['bytes_on_disk'])}")
+    lines.append("attributes:")
+    for key, value in s["attrs"].items():
+        lines.append(f"  {key}: {_short(value)}")
+    lines.append("inputs:" + ("" if s["inputs"] else " (none)"))
+    lines.extend(f"  {p}" for p in s["inputs"])
+    return "\n".join(lines)
+
+
+def _bvh_text(s: dict) -> str:
+    lines = [f"{s['path']}: BVH, {s['n_joints']} joints, {s['n_end_sites']} end sites, "
+             f"{s['n_frames']} frames at {s['fps']:.4g} Hz ({s['duration_s']:.2f} s)", "joints:"]
+    width = max(len(j["name"]) for j in s["joints"])
+    for j in s["joints"]:
+        lines.append(f"  {j['name']:<{width}}  parent {j['parent'] or '-':<{width}}  channels {' '.join(j['channels'])}")
+    if "positions_csv" in s:
+        lines.append(f"positions written to {s['positions_csv']}")
+    return "\n".join(lines)

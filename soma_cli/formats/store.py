@@ -1,0 +1,413 @@
+"""zarr v3 stores: schemas per kind, validation on open, atomic and locked writing.
+
+Every store is a zarr v3 group whose root attributes hold `soma_kind`, `soma_version`, `created_by`
+(the command line), `inputs` (paths it was made from) and `soma_complete` (set last). A store is written
+under a hidden partial name beside its final path (`.NAME.partial`) while an exclusive lock file
+(`.NAME.lock`) is held, and renamed into place only when complete: a killed writer never leaves a store
+that opens as complete, and two writers of the same output never mix (the second fails clearly).
+`man soma-formats` is the authority on each kind's arrays; SCHEMAS below is its machine-readable form.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import shutil
+import sys
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from soma_cli import __version__
+from soma_cli.errors import InputError
+
+Dim = str | int
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    dtype: str
+    dims: tuple[Dim, ...]
+    doc: str
+    required: bool = True
+
+
+@dataclass(frozen=True)
+class StoreSchema:
+    kind: str
+    doc: str
+    arrays: dict[str, ArraySpec]
+    attrs: dict[str, str] = field(default_factory=dict)  # required attribute -> meaning
+
+
+def _a(dtype, dims, doc, required=True):
+    return ArraySpec(dtype, tuple(dims), doc, required)
+
+
+# Dimension names: T frames, L landmarks (4 per marker), N vertices per layer, F faces, J joints,
+# C cameras, D detections, M markers, Nm individual-muscle vertices, Fm their faces, K muscles.
+SCHEMAS: dict[str, StoreSchema] = {
+    "detections": StoreSchema(
+        "detections",
+        "2D ArUco marker detections, columnar: storage grows with the number of detections.",
+        {
+            "camera": _a("int16", ["D"], "camera index into attrs.cameras"),
+            "frame": _a("int32", ["D"], "frame index"),
+            "marker": _a("int32", ["D"], "suit marker index (landmark = 4*marker + corner); -1 = id not on the suit"),
+            "marker_id": _a("int16", ["D"], "decoded dictionary id"),
+            "corners": _a("float32", ["D", 4, 2], "corner pixels (x, y), distorted image coordinates, OpenCV order"),
+            "quality": _a("float32", ["D", 4], "per-corner quality in [0, 1]; NaN = unknown"),
+            "filled": _a("bool", ["D"], "True where the detection was made by 2D gap filling"),
+            "offsets": _a("int64", ["C", "T1"], "row offsets: detections of camera c, frame t are rows offsets[c,t]:offsets[c,t+1]"),
+        },
+        {"cameras": "camera names, in index order", "image_sizes": "[[width, height], ...] per camera",
+         "fps": "frame rate (Hz)", "n_frames": "number of frames", "dictionary": "ArUco dictionary name",
+         "calibration": "the cameras JSON this store was detected against (embedded)"},
+    ),
+    "tracks": StoreSchema(
+        "tracks",
+        "Dense 3D landmark tracks in metres, world frame; NaN = not reconstructed.",
+        {
+            "points": _a("float32", ["T", "L", 3], "landmark positions (m)"),
+            "reproj_error": _a("float32", ["T", "L"], "RMS reprojection error (px); NaN where missing"),
+            "n_views": _a("int16", ["T", "L"], "cameras used"),
+            "changed": _a("uint8", ["T", "L"], "bit mask of filter steps that changed the point (1 gap, 2 median, 4 consensus)", False),
+        },
+        {"fps": "frame rate (Hz)", "n_markers": "markers on the suit", "landmarks": "number of landmarks L"},
+    ),
+    "canonical": StoreSchema(
+        "canonical",
+        "The subject's canonical template: layers, skinning, skeleton, bound markers and muscles.",
+        {
+            "skin": _a("float32", ["N", 3], "skin layer vertices in the bind pose (m)"),
+            "muscle": _a("float32", ["N", 3], "muscle layer vertices (same topology)"),
+            "bone": _a("float32", ["N", 3], "bone layer vertices (same topology)"),
+            "faces": _a("int32", ["F", 3], "triangles shared by the three layers"),
+            "skin_weights": _a("float32", ["N", "J"], "LBS weights, rows sum to 1"),
+            "joint_parents": _a("int32", ["J"], "parent index, -1 for the root"),
+            "joint_offsets": _a("float32", ["J", 3], "rest offsets from the parent (m)"),
+            "bind_transforms": _a("float32", ["J", 4, 4], "world transforms of the joints in the bind pose"),
+            "p_bind": _a("float32", ["L", 3], "bound landmark positions on the skin; NaN = not bound"),
+            "marker_face": _a("int32", ["L"], "skin face of each landmark; -1 = not bound"),
+            "marker_bary": _a("float32", ["L", 3], "barycentric coordinates in that face"),
+            "marker_weights": _a("float32", ["L", "J"], "landmark LBS weights"),
+            "muscle_of": _a("int32", ["L"], "individual muscle under the landmark; -1 = none"),
+            "muscle_vertices": _a("float32", ["Nm", 3], "individual-muscle vertices, concatenated", False),
+            "muscle_faces": _a("int32", ["Fm", 3], "their triangles (indices local to each muscle)", False),
+            "muscle_vertex_offsets": _a("int64", ["K1"], "vertex range of muscle k: offsets[k]:offsets[k+1]", False),
+            "muscle_face_offsets": _a("int64", ["K1"], "face range of muscle k", False),
+            "muscle_bind_face": _a("int32", ["Nm"], "muscle-layer face each muscle vertex is bound to", False),
+            "muscle_bind_bary": _a("float32", ["Nm", 3], "barycentric coordinates of the binding", False),
+            "muscle_bind_offset": _a("float32", ["Nm", 3], "offset from the bound point (m), in the bind pose", False),
+        },
+        {"joint_names": "joint names in BVH order", "muscle_names": "individual muscle names"},
+    ),
+    "residuals": StoreSchema(
+        "residuals",
+        "Canonical marker residuals of one shot (the paper's inverse-blended residuals).",
+        {
+            "pose6d": _a("float32", ["T", "J", 6], "local joint rotations, continuous 6D (first two columns of R)"),
+            "root_translation": _a("float32", ["T", 3], "root position (m)"),
+            "features": _a("float32", ["T", "P"], "pose features (R_rel - I) of the non-root joints, P = 9(J-1)"),
+            "delta": _a("float32", ["T", "L", 3], "canonical residuals (m); NaN where not visible"),
+            "mask": _a("bool", ["T", "L"], "visible"),
+        },
+        {"fps": "frame rate (Hz)", "shot": "shot name", "joint_names": "joint names"},
+    ),
+    "predictions": StoreSchema(
+        "predictions",
+        "Model outputs for a motion: canonical displacements and posed layers.",
+        {
+            "d_musc": _a("float32", ["T", "N", 3], "canonical muscle-layer displacement (m)"),
+            "d_res": _a("float32", ["T", "N", 3], "canonical skin residual displacement (m)"),
+            "skin": _a("float32", ["T", "N", 3], "posed skin vertices (m)"),
+            "muscle": _a("float32", ["T", "N", 3], "posed muscle-layer vertices (m)"),
+            "bone": _a("float32", ["T", "N", 3], "posed bone-layer vertices (m)"),
+            "faces": _a("int32", ["F", 3], "triangles of the layers"),
+            "muscles": _a("float32", ["T", "Nm", 3], "posed individual-muscle vertices (m)", False),
+        },
+        {"fps": "frame rate (Hz)"},
+    ),
+    "truth": StoreSchema(
+        "truth",
+        "Ground truth of a synthetic subject (never read by the pipeline, only by evaluation).",
+        {},
+        {},
+    ),
+}
+
+
+def _check_kind(kind: str) -> StoreSchema:
+    if kind not in SCHEMAS:
+        raise ValueError(f"unknown store kind {kind!r}")
+    return SCHEMAS[kind]
+
+
+def _sidecar(path: Path, suffix: str) -> Path:
+    return path.parent / f".{path.name}.{suffix}"
+
+
+def partial_path(path: str | Path) -> Path:
+    """Where the store at `path` is written until it is complete."""
+    return _sidecar(Path(path), "partial")
+
+
+class Lock:
+    """An exclusive, non-blocking lock on `.NAME.lock` beside a store (released on close or process death)."""
+
+    def __init__(self, path: Path):
+        self.path = _sidecar(path, "lock")
+        self._fd = None
+
+    def acquire(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise InputError(f"{self.path.parent / self.path.name[1:-5]}: another soma process is writing this "
+                             "output now; wait for it or choose another --out") from None
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            try:
+                self.path.unlink(missing_ok=True)
+            finally:
+                os.close(self._fd)
+                self._fd = None
+
+
+def _command_line() -> str:
+    return " ".join(["soma", *sys.argv[1:]]) if sys.argv and sys.argv[0].endswith("soma") else " ".join(sys.argv)
+
+
+class StoreWriter:
+    """Writes one store atomically. Use as a context manager::
+
+        with create_store(out, "tracks", force=force, inputs=[src]) as w:
+            w.create_array("points", shape=(T, L, 3), chunks=(64, L, 3), fill_value=np.nan)
+            ...
+        # here the store exists at `out`, validated and complete
+
+    On an exception (or Ctrl-C) the partial store is kept only when `resume=True` was asked for (so a
+    rerun with --resume can continue it), else removed. The final path is never touched until success.
+    """
+
+    def __init__(self, path: Path, kind: str, *, force: bool, resume: bool, inputs, attrs: dict | None,
+                 fingerprint: str | None):
+        import zarr
+
+        self.path = Path(path)
+        self.kind = kind
+        self.schema = _check_kind(kind)
+        self.resume = resume
+        self.partial = partial_path(self.path)
+        self.lock = Lock(self.path)
+        self.resumed = False
+        if self.path.exists() and not force:
+            raise InputError(f"{self.path}: output exists; pass --force to replace it, or choose another --out")
+        if not self.path.parent.exists():
+            raise InputError(f"{self.path.parent}: output folder does not exist")
+        self.lock.acquire()
+        try:
+            if self.partial.exists():
+                old = _read_root_attrs(self.partial)
+                if resume and old.get("soma_kind") == kind and old.get("soma_fingerprint") == fingerprint:
+                    self.resumed = True
+                else:
+                    shutil.rmtree(self.partial)
+            if self.resumed:
+                self.group = zarr.open_group(zarr.storage.LocalStore(self.partial), mode="r+")
+            else:
+                self.group = zarr.open_group(zarr.storage.LocalStore(self.partial), mode="w", zarr_format=3)
+                self.group.attrs.update({
+                    "soma_kind": kind,
+                    "soma_version": __version__,
+                    "created_by": _command_line(),
+                    "inputs": [str(p) for p in (inputs or [])],
+                    "soma_complete": False,
+                    "soma_fingerprint": fingerprint,
+                    **(attrs or {}),
+                })
+        except BaseException:
+            self.lock.release()
+            raise
+
+    # -- writing -----------------------------------------------------------------------------------
+    @property
+    def attrs(self):
+        return self.group.attrs
+
+    def create_array(self, name: str, shape, *, chunks=None, fill_value=None, dtype=None, data=None):
+        """Create (or, when resuming, reopen) array `name`, dtype from the schema unless given."""
+        spec = self.schema.arrays.get(name)
+        dtype = dtype or (spec.dtype if spec else None)
+        if dtype is None:
+            raise ValueError(f"array {name!r} is not in the {self.kind!r} schema: give a dtype")
+        shape = tuple(int(s) for s in shape)
+        if self.resumed and name in self.group:
+            arr = self.group[name]
+            if tuple(arr.shape) == shape:
+                return arr
+            del self.group[name]
+        if fill_value is None:
+            fill_value = np.nan if np.dtype(dtype).kind == "f" else 0
+        arr = self.group.create_array(name, shape=shape, dtype=dtype,
+                                      chunks=chunks if chunks is not None else "auto",
+                                      fill_value=fill_value, overwrite=True)
+        if data is not None:
+            arr[...] = data
+        return arr
+
+    def write(self, name: str, data, *, chunks=None, fill_value=None):
+        """Create array `name` holding `data` (dtype cast to the schema's)."""
+        spec = self.schema.arrays.get(name)
+        data = np.asarray(data, dtype=spec.dtype if spec else None)
+        return self.create_array(name, data.shape, chunks=chunks, fill_value=fill_value, dtype=str(data.dtype),
+                                 data=data)
+
+    # -- finishing ---------------------------------------------------------------------------------
+    def commit(self) -> None:
+        validate(self.group, self.kind, self.partial, complete_check=False)
+        self.group.attrs["soma_complete"] = True
+        if self.path.exists():
+            aside = _sidecar(self.path, f"old-{uuid.uuid4().hex[:8]}")
+            os.rename(self.path, aside)
+            os.rename(self.partial, self.path)
+            shutil.rmtree(aside, ignore_errors=True)
+        else:
+            os.rename(self.partial, self.path)
+
+    def abort(self) -> None:
+        if not self.resume:
+            shutil.rmtree(self.partial, ignore_errors=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        try:
+            if exc_type is None:
+                try:
+                    self.commit()
+                except BaseException:
+                    self.abort()
+                    raise
+            else:
+                self.abort()
+        finally:
+            self.lock.release()
+        return False
+
+
+def create_store(path, kind: str, *, force: bool = False, resume: bool = False, inputs=(), attrs=None,
+                 fingerprint: str | None = None) -> StoreWriter:
+    """Start writing a store of `kind` at `path` (see StoreWriter). `fingerprint` identifies the inputs and
+    parameters: a partial store is resumed only when it was started with the same fingerprint."""
+    return StoreWriter(Path(path), kind, force=force, resume=resume, inputs=inputs, attrs=attrs,
+                       fingerprint=fingerprint)
+
+
+def _read_root_attrs(path: Path) -> dict:
+    import json
+
+    meta = path / "zarr.json"
+    try:
+        return json.loads(meta.read_text()).get("attributes", {}) or {}
+    except (OSError, ValueError, AttributeError):
+        return {}
+
+
+@dataclass
+class Store:
+    path: Path
+    kind: str
+    group: object
+
+    @property
+    def attrs(self) -> dict:
+        return dict(self.group.attrs)
+
+    def __getitem__(self, name):
+        return self.group[name]
+
+    def __contains__(self, name) -> bool:
+        return name in self.group
+
+    def read(self, name: str) -> np.ndarray:
+        return self.group[name][...]
+
+
+def open_store(path, kind: str | tuple[str, ...] | None = None) -> Store:
+    """Open and validate a complete store; `kind` restricts what is accepted. Raises InputError."""
+    import zarr
+
+    path = Path(path)
+    if not path.exists():
+        hint = " (an unfinished write of it exists: rerun that command, with --resume where it has one)" \
+            if partial_path(path).exists() else ""
+        raise InputError(f"{path}: no such store{hint}")
+    if not (path / "zarr.json").is_file():
+        raise InputError(f"{path}: not a zarr v3 store (no zarr.json)")
+    attrs = _read_root_attrs(path)
+    found = attrs.get("soma_kind")
+    if not isinstance(found, str):
+        raise InputError(f"{path}: not a soma store (no soma_kind attribute)")
+    kinds = (kind,) if isinstance(kind, str) else kind
+    if kinds and found not in kinds:
+        raise InputError(f"{path} is a {found!r} store, expected {' or '.join(repr(k) for k in kinds)}")
+    if attrs.get("soma_complete") is not True:
+        raise InputError(f"{path}: store is incomplete (its writer did not finish); rerun the command that makes it")
+    try:
+        group = zarr.open_group(zarr.storage.LocalStore(path, read_only=True), mode="r")
+    except Exception as err:
+        raise InputError(f"{path}: cannot open as zarr: {err}") from None
+    if found in SCHEMAS:
+        validate(group, found, path)
+    return Store(path, found, group)
+
+
+def validate(group, kind: str, path: Path, *, complete_check: bool = True) -> None:
+    """Check required arrays, dtypes, shapes (dimension names must agree across arrays) and attributes."""
+    schema = _check_kind(kind)
+    bound: dict[str, int] = {}
+    for name, spec in schema.arrays.items():
+        if name not in group:
+            if spec.required:
+                raise InputError(f"{path}: {kind} store lacks array {name!r}")
+            continue
+        arr = group[name]
+        if np.dtype(arr.dtype) != np.dtype(spec.dtype):
+            raise InputError(f"{path}: array {name} has dtype {arr.dtype}, expected {spec.dtype}")
+        shape = tuple(arr.shape)
+        expected = "(" + ", ".join(str(d) for d in spec.dims) + ")"
+        if len(shape) != len(spec.dims):
+            raise InputError(f"{path}: array {name} has shape {shape}, expected {expected}")
+        for size, dim in zip(shape, spec.dims):
+            if isinstance(dim, int):
+                if size != dim:
+                    raise InputError(f"{path}: array {name} has shape {shape}, expected {expected}")
+            elif dim in bound and bound[dim] != size:
+                raise InputError(f"{path}: array {name} has shape {shape}, expected {expected} with "
+                                 f"{dim}={bound[dim]} as in the other arrays")
+            else:
+                bound[dim] = size
+    attrs = group.attrs
+    for key in schema.attrs:
+        if key not in attrs:
+            raise InputError(f"{path}: {kind} store lacks attribute {key!r}")
+
+
+def size_on_disk(path: Path) -> int:
+    total = 0
+    for root, _dirs, files in os.walk(path):
+        for f in files:
+            try:
+                total += os.path.getsize(os.path.join(root, f))
+            except OSError:
+                pass
+    return total
