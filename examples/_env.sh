@@ -11,15 +11,15 @@ for candidate in python3.13 python3.12 python3.11 python3; do
 done
 [ -n "$PY" ] || { echo "soma setup: Python 3.11 or newer is needed (none found on PATH)" >&2; exit 2; }
 STAMP="$VENV/.soma-stamp"
-WANT="$( (cat "$ROOT/pyproject.toml"; echo "extras=${SOMA_EXTRAS:-}") | sha256sum | cut -d' ' -f1)"
+WANT="$(sha256sum "$ROOT/pyproject.toml" | cut -d' ' -f1)"
 if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; then
     echo "soma setup: preparing $VENV (first run takes a few minutes)" >&2
     [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
     "$VENV/bin/python" -m pip install -q --upgrade pip 2>&1 | grep -v '^WARNING: Location' >&2 || true
     # The pinned CPU build first: an unpinned resolve would pull a multi-GB CUDA build.
     "$VENV/bin/python" -m pip install -q "torch==2.13.0" 2>&1 | grep -v '^WARNING: Location' >&2 || true
-    spec="$ROOT"; [ -n "${SOMA_EXTRAS:-}" ] && spec="$ROOT[${SOMA_EXTRAS}]"
-    "$VENV/bin/python" -m pip install -q -e "$spec" 2>&1 | grep -v '^WARNING: Location' >&2 || true
+    # One environment for both Quick-start commands: the package with its test tools.
+    "$VENV/bin/python" -m pip install -q -e "$ROOT[test]" 2>&1 | grep -v '^WARNING: Location' >&2 || true
     "$VENV/bin/python" -c 'import soma_cli, torch, cv2, zarr' || { echo "soma setup: installation failed" >&2; exit 1; }
     echo "$WANT" > "$STAMP"
 fi

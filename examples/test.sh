@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Quick start, command 2: set up the environment (with test tools) and run the whole test suite.
 set -euo pipefail
-SOMA_EXTRAS=test source "$(dirname "$0")/_env.sh"
+source "$(dirname "$0")/_env.sh"
 cd "$ROOT"
 exec python -m pytest "$@"

@@ -83,6 +83,8 @@ def main(argv: list[str] | None = None) -> None:
         code = EXIT_INPUT
     except typer_exceptions.Exit as err:
         code = err.exit_code
+        if code == EXIT_INTERRUPTED:  # typer turns Ctrl-C inside a command into Exit(130)
+            print("soma: interrupted", file=sys.stderr)
     except KeyboardInterrupt:
         print("soma: interrupted", file=sys.stderr)
         code = EXIT_INTERRUPTED

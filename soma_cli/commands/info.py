@@ -13,7 +13,9 @@ from soma_cli.runtime import log
 
 
 def info(
-    target: Path = typer.Argument(..., help="A soma store (.zarr) or a BVH file.", show_default=False),
+    target: Optional[Path] = typer.Argument(
+        None, help="A soma store (.zarr) or a BVH file. Omitted: the last manifest line on stdin.",
+        show_default=False),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout instead of text."),
     positions: Optional[Path] = typer.Option(
         None, "--positions", metavar="OUT.csv",
@@ -22,6 +24,10 @@ def info(
 ) -> None:
     """Describe a store (kind, arrays with shape, dtype, chunks and size on disk, attributes, inputs) or a
     BVH file (joints, parents, channel orders, frame count and rate)."""
+    from soma_cli.formats.manifest import input_path
+    from soma_cli.formats.store import SCHEMAS
+
+    target = input_path(target, tuple(SCHEMAS), "store")
     if target.suffix.lower() == ".bvh":
         from soma_cli.formats import bvh
 

@@ -1,0 +1,28 @@
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = Path(__file__).resolve().parent / "data"
+
+os.environ.setdefault("SOMA_NO_PROGRESS", "1")
+
+
+def run_soma(*args, input=None, cwd=None, env=None, timeout=600):
+    """Run the real CLI in a subprocess; returns CompletedProcess with text stdout/stderr."""
+    full_env = {**os.environ, **(env or {})}
+    return subprocess.run([sys.executable, "-m", "soma_cli", *map(str, args)], input=input, cwd=cwd,
+                          env=full_env, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture
+def soma():
+    return run_soma
+
+
+@pytest.fixture
+def data_dir():
+    return DATA
