@@ -67,6 +67,8 @@ def main(argv: list[str] | None = None) -> None:
     try:
         rc = command.main(args=args, prog_name="soma", standalone_mode=False)
         code = rc if isinstance(rc, int) else 0
+        if code == EXIT_INTERRUPTED:  # typer turns Ctrl-C inside a command into a returned 130
+            print("soma: interrupted", file=sys.stderr)
     except SomaError as err:
         if debug:
             traceback.print_exc()
