@@ -34,6 +34,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     rich_markup_mode=None,
 )
+typer.completion.completion_init()  # registers bash/zsh/fish for _SOMA_COMPLETE (add_completion=False skips it)
 
 
 def _version(value: bool) -> None:
