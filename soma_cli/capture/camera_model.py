@@ -128,7 +128,7 @@ class CameraRig:
 
     @cached_property
     def dist(self) -> np.ndarray:
-        return _read_only(distortion_to_8(np.stack([distortion_to_8(camera.dist) for camera in self.cameras])))
+        return _read_only(np.stack([distortion_to_8(camera.dist) for camera in self.cameras]))
 
     @cached_property
     def R(self) -> np.ndarray:
@@ -223,9 +223,10 @@ def _per_camera_coefficients(dist: np.ndarray, n_cameras: int) -> list[np.ndarra
     return [dist8[:, i : i + 1] for i in range(8)]
 
 
-def _check_cameras_points(points: np.ndarray, n_cameras: int, what: str) -> None:
-    if points.ndim != 3 or points.shape[0] != n_cameras or points.shape[2] != 2:
-        raise ValueError(f"{what} must be (C, N, 2) with C={n_cameras}, got {points.shape}")
+def _check_cameras_points(points: np.ndarray, n_cameras: int | None, what: str) -> None:
+    if points.ndim != 3 or points.shape[2] != 2 or (n_cameras is not None and points.shape[0] != n_cameras):
+        expected = "(C, N, 2)" if n_cameras is None else f"(C, N, 2) with C={n_cameras}"
+        raise ValueError(f"{what} must be {expected}, got {points.shape}")
 
 
 def distort_normalised(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -233,56 +234,76 @@ def distort_normalised(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
 
     xy: (C, N, 2) undistorted normalised coordinates; dist: (C, k) -> (C, N, 2) distorted normalised.
     """
+    return _distort_with_jacobian(xy, dist, jacobian=False)[0]
+
+
+def _distort_with_jacobian(xy: np.ndarray, dist: np.ndarray, jacobian: bool):
+    """Distorted coordinates (C, N, 2) and, when asked, their Jacobian d(x_d, y_d)/d(x, y) (C, N, 2, 2).
+
+    With g = d radial / d r^2 = (num' den - num den') / den^2:
+      dx_d/dx = radial + 2 x^2 g + 2 p1 y + 6 p2 x     dx_d/dy = 2 x y g + 2 p1 x + 2 p2 y
+      dy_d/dx = dx_d/dy                                dy_d/dy = radial + 2 y^2 g + 6 p1 y + 2 p2 x
+    """
     xy = np.asarray(xy, dtype=np.float64)
-    n_cameras = np.shape(dist)[0] if np.ndim(dist) == 2 else -1
-    _check_cameras_points(xy, n_cameras, "xy")
+    _check_cameras_points(xy, None, "xy")
     k1, k2, p1, p2, k3, k4, k5, k6 = _per_camera_coefficients(dist, xy.shape[0])
     x, y = xy[..., 0], xy[..., 1]
     r2 = x * x + y * y
-    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    numerator = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    denominator = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    radial = numerator / denominator
     x_d = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
     y_d = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return np.stack([x_d, y_d], axis=-1)
+    distorted = np.stack([x_d, y_d], axis=-1)
+    if not jacobian:
+        return distorted, None
+    d_numerator = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+    d_denominator = k4 + r2 * (2 * k5 + 3 * k6 * r2)
+    g = (d_numerator * denominator - numerator * d_denominator) / (denominator * denominator)
+    dxd_dx = radial + 2 * x * x * g + 2 * p1 * y + 6 * p2 * x
+    dxd_dy = 2 * x * y * g + 2 * p1 * x + 2 * p2 * y
+    dyd_dy = radial + 2 * y * y * g + 6 * p1 * y + 2 * p2 * x
+    J = np.stack([np.stack([dxd_dx, dxd_dy], axis=-1), np.stack([dxd_dy, dyd_dy], axis=-1)], axis=-2)
+    return distorted, J
 
 
 def undistort_normalised(
-    xy_distorted: np.ndarray, dist: np.ndarray, max_iterations: int = 100, tolerance: float = 1e-14
+    xy_distorted: np.ndarray, dist: np.ndarray, max_iterations: int = 50, tolerance: float = 1e-13
 ) -> np.ndarray:
     """Invert the lens distortion: distorted normalised coordinates -> undistorted ones.
 
     xy_distorted: (C, N, 2); dist: (C, k) -> (C, N, 2).
-    The model has no closed-form inverse. Like OpenCV's undistortPoints this runs the fixed-point
-    iteration x <- (x_d - tangential(x)) / radial(x), starting from x = x_d, but it runs each point
-    until its step is below `tolerance` (normalised units; 1e-14 is ~1e-11 px at f = 1000 px) instead
-    of a fixed 5 iterations, so strong distortion near the image corners is still inverted exactly.
-    Points that have not converged after `max_iterations`, or where the radial factor is not positive
-    (outside the region where the model is invertible), become NaN rather than a wrong answer.
+    The model has no closed-form inverse, so this iterates from x = x_d as OpenCV's undistortPoints
+    does, but with Newton steps x <- x - J(x)^-1 (distort(x) - x_d) run until the residual
+    |distort(x) - x_d| is below `tolerance` (normalised units; 1e-13 is ~1e-10 px at f = 1000 px).
+    OpenCV's fixed-point update x <- (x_d - tangential(x)) / radial(x), run for 5 iterations by
+    default, stops short or diverges near the image corners under strong distortion (290 of 3185 grid
+    points of the 640x480 ChArUco tutorial calibration do not converge even in 100 iterations);
+    Newton converges there in a few steps.
+    Points that do not converge in `max_iterations`, or whose solution lies where the model folds over
+    (Jacobian determinant <= 0, so the inverse is not unique), become NaN rather than a wrong answer.
     """
     xy_distorted = np.asarray(xy_distorted, dtype=np.float64)
-    n_cameras = np.shape(dist)[0] if np.ndim(dist) == 2 else -1
-    _check_cameras_points(xy_distorted, n_cameras, "xy_distorted")
-    k1, k2, p1, p2, k3, k4, k5, k6 = _per_camera_coefficients(dist, xy_distorted.shape[0])
-    x_d, y_d = xy_distorted[..., 0], xy_distorted[..., 1]
-    x, y = x_d.copy(), y_d.copy()
-    converged = ~(np.isfinite(x_d) & np.isfinite(y_d))  # NaN stays NaN and needs no iterations
-    failed = np.zeros_like(converged)
-    for _ in range(max_iterations):
-        if converged.all():
+    _check_cameras_points(xy_distorted, None, "xy_distorted")
+    xy = xy_distorted.copy()
+    done = ~np.all(np.isfinite(xy_distorted), axis=-1)  # NaN stays NaN and needs no iterations
+    failed = np.zeros_like(done)
+    for _ in range(max_iterations + 1):
+        distorted, J = _distort_with_jacobian(xy, dist, jacobian=True)
+        residual = distorted - xy_distorted
+        determinant = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+        converged = ~done & (np.max(np.abs(residual), axis=-1) <= tolerance)
+        failed |= converged & ~(determinant > 0)
+        failed |= ~done & ~np.all(np.isfinite(distorted), axis=-1)
+        done |= failed | converged
+        if done.all():
             break
-        r2 = x * x + y * y
-        radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
         with np.errstate(divide="ignore", invalid="ignore"):
-            x_next = (x_d - 2 * p1 * x * y - p2 * (r2 + 2 * x * x)) / radial
-            y_next = (y_d - p1 * (r2 + 2 * y * y) - 2 * p2 * x * y) / radial
-        failed |= ~converged & ~(radial > 0)
-        step = np.maximum(np.abs(x_next - x), np.abs(y_next - y))
-        active = ~converged & ~failed
-        x = np.where(active, x_next, x)
-        y = np.where(active, y_next, y)
-        converged |= active & (step <= tolerance)
-    undistorted = np.stack([x, y], axis=-1)
-    undistorted[~converged | failed] = np.nan
-    return undistorted
+            step_x = (J[..., 1, 1] * residual[..., 0] - J[..., 0, 1] * residual[..., 1]) / determinant
+            step_y = (J[..., 0, 0] * residual[..., 1] - J[..., 1, 0] * residual[..., 0]) / determinant
+        xy = np.where(done[..., None], xy, xy - np.stack([step_x, step_y], axis=-1))
+    xy[failed | ~done] = np.nan
+    return xy
 
 
 def world_to_camera(points_world: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -380,31 +401,3 @@ def camera_centres(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
     return -np.einsum("cji,cj->ci", R, t)
-
-
-def rotation_from_rodrigues(rotation_vectors: np.ndarray) -> np.ndarray:
-    """Rodrigues (axis * angle, radians) vectors -> rotation matrices, as cv2.Rodrigues.
-
-    rotation_vectors: (..., 3) -> (..., 3, 3).
-    R = I + a [r]x + b [r]x^2 with theta = |r|, a = sin(theta)/theta, b = (1 - cos(theta))/theta^2;
-    below theta = 1e-4 a and b come from their Taylor series (error < 1e-17) to avoid 0/0.
-    """
-    r = np.asarray(rotation_vectors, dtype=np.float64)
-    if r.shape[-1:] != (3,):
-        raise ValueError(f"rotation vectors must be (..., 3), got {r.shape}")
-    theta2 = np.sum(r * r, axis=-1)
-    theta = np.sqrt(theta2)
-    small = theta < 1e-4
-    safe_theta = np.where(small, 1.0, theta)
-    a = np.where(small, 1 - theta2 / 6, np.sin(safe_theta) / safe_theta)
-    b = np.where(small, 0.5 - theta2 / 24, (1 - np.cos(safe_theta)) / (safe_theta * safe_theta))
-    zero = np.zeros_like(r[..., 0])
-    cross = np.stack(
-        [
-            np.stack([zero, -r[..., 2], r[..., 1]], axis=-1),
-            np.stack([r[..., 2], zero, -r[..., 0]], axis=-1),
-            np.stack([-r[..., 1], r[..., 0], zero], axis=-1),
-        ],
-        axis=-2,
-    )
-    return np.eye(3) + a[..., None, None] * cross + b[..., None, None] * (cross @ cross)

@@ -1,0 +1,523 @@
+"""Camera calibration files: soma's cameras JSON (read and written), calibration TOML and OpenCV files (read).
+
+`load_cameras` recognises the format by the file's content, not its name:
+  1. a JSON object with "format": "soma-cameras"  -> soma's own format (CAMERAS_JSON_FIELDS below);
+  2. an OpenCV FileStorage file (YAML starting with %YAML, XML, or JSON with a "camera_matrix" entry)
+     -> one camera (CAMERA_IMPORT_FORMATS below);
+  3. anything else is read as TOML: the calibration.toml of aniposelib, Pose2Sim or caliscope.
+Every problem is an InputError with one line "FILE: camera NAME: what is wrong" (or "FILE: ..." when it
+is not about one camera). `save_cameras` writes soma's JSON; loading what it wrote gives back an equal
+rig, every number bit for bit.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import tomllib
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from soma_cli.body.rotations import axis_angle_to_matrix
+from soma_cli.capture.camera_model import Camera, CameraRig
+from soma_cli.errors import InputError
+
+FORMAT_NAME = "soma-cameras"
+FORMAT_VERSION = 1
+
+CAMERAS_JSON_FIELDS = """
+A cameras JSON file holds the calibration of the cameras of one capture: `soma` reads it wherever
+cameras are needed and writes it when it makes or converts a calibration; the detections store
+embeds the same object in its `calibration` attribute. Cameras follow OpenCV's model
+(see "World frame and cameras"): x_cam = R x + t, then the distortion, then u = fx x + s y + cx,
+v = fy y + cy. All numbers must be finite (NaN and Infinity are refused); fields not listed here are
+ignored.
+
+format
+    "soma-cameras" (string, required): how the file is recognised, whatever its name.
+version
+    1 (integer, required); a file of a newer version is refused.
+cameras
+    the cameras, a non-empty array of objects (required). Their order gives the camera index used by
+    every store made with these cameras.
+cameras[].name
+    the camera's name, a non-empty string unique among the cameras (required).
+cameras[].size
+    [width, height], the image size in pixels, positive integers (required).
+cameras[].K
+    the 3x3 intrinsic matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] in pixels, fx > 0, fy > 0
+    (required).
+cameras[].dist
+    the distortion coefficients in OpenCV's order, 4, 5 or 8 of them: [k1, k2, p1, p2],
+    [k1, k2, p1, p2, k3] or [k1, k2, p1, p2, k3, k4, k5, k6] (the rational model; required).
+cameras[].R
+    the 3x3 world-to-camera rotation matrix, orthonormal with determinant +1 within 1e-6 (required).
+cameras[].t
+    [tx, ty, tz], the world-to-camera translation in metres (required); the camera centre in the
+    world is -R^T t.
+cameras[].fps
+    the frame rate in hertz, a positive number (optional; absent or null when unknown).
+world
+    an object describing the world frame (optional).
+world.up
+    "y" or "z": the world axis that points up (optional; absent or null when unknown).
+world.units
+    "m" (optional): the unit of t and of every 3D result; no other unit is accepted.
+
+For example (one camera):
+
+    {"format": "soma-cameras", "version": 1,
+     "cameras": [{"name": "cam_01", "size": [1920, 1080],
+                  "K": [[1400.0, 0.0, 959.5], [0.0, 1400.0, 539.5], [0.0, 0.0, 1.0]],
+                  "dist": [-0.1, 0.02, 0.0, 0.0],
+                  "R": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+                  "t": [0.0, 0.0, 3.0], "fps": 25.0}],
+     "world": {"up": "y", "units": "m"}}
+"""
+
+CAMERA_IMPORT_FORMATS = """
+Wherever soma reads cameras it also reads, recognised by their content rather than their names, the
+calibration TOML files of aniposelib, Pose2Sim and caliscope, and OpenCV FileStorage camera files.
+Their translations are taken as metres (the files do not say; a warning is printed when they exceed
+50). The world's up axis is unknown for these files.
+
+calibration TOML
+    the cameras are the top-level tables with any of the keys matrix, distortions, rotation,
+    translation, size ([cam_1], [cam_2], ...; other tables such as [metadata] or [charuco] are
+    skipped), or, when the file has a [cameras] table, its sub-tables ([cameras.0], [cameras.1],
+    ...). They are ordered by their table keys with numbers compared as numbers (cam_2 before
+    cam_10). In each: name (optional, default the table key); size [width, height] (whole numbers,
+    1088.0 is accepted); matrix (K); distortions (4, 5 or 8 coefficients); rotation, world to
+    camera, a Rodrigues vector [rx, ry, rz] in radians or a 3x3 matrix; translation, world to
+    camera. fisheye = true is refused (the fisheye model is not supported); a camera with
+    ignore = true (caliscope) is skipped with a warning. Other keys are ignored.
+OpenCV FileStorage
+    YAML (starting with %YAML, or without the header), XML or JSON as written by cv2.FileStorage, for
+    example by OpenCV's calibration samples: one camera. camera_matrix (3x3 !!opencv-matrix);
+    distortion_coefficients (4, 5 or 8 values, or 12 or 14 whose extra values are 0);
+    image_width and image_height (integers; when both are absent the image size must be given
+    separately); camera_name (optional, default the file name without its extension); R (3x3 or a
+    Rodrigues vector) and T (3 values), world to camera, both or neither (default: the camera at the
+    world origin looking along +z).
+"""
+
+FORMAT_DOC = [("Cameras JSON", CAMERAS_JSON_FIELDS), ("Camera calibrations of other tools", CAMERA_IMPORT_FORMATS)]
+
+__doc__ = f"{__doc__}\nCameras JSON\n{CAMERAS_JSON_FIELDS}\nCamera calibrations of other tools\n{CAMERA_IMPORT_FORMATS}"
+
+_TOML_CAMERA_KEYS = ("matrix", "distortions", "rotation", "translation", "size")
+_LARGE_TRANSLATION_M = 50.0  # a studio is smaller: bigger translations suggest millimetres
+
+
+class _Problem(Exception):
+    """One phrase saying what is wrong with a field; the caller adds the file and camera."""
+
+
+# --- public API ---------------------------------------------------------------------------------
+
+
+def load_cameras(path: str | Path, *, default_size: tuple[int, int] | None = None) -> CameraRig:
+    """Read a camera calibration file of any supported format (recognised by content).
+
+    default_size: (width, height) used for an OpenCV file that gives no image size; ignored otherwise.
+    Raises InputError naming the file (and the camera) for every problem.
+    """
+    path = Path(path)
+    source = str(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{source}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{source}: is a directory, not a camera calibration file") from None
+    except OSError as error:
+        raise InputError(f"{source}: cannot read: {error.strerror or error}") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise InputError(f"{source}: not a text file (expected soma cameras JSON, calibration TOML or OpenCV YAML)") \
+            from None
+    head = text.lstrip()
+    if head.startswith(("%YAML", "<?xml", "<opencv_storage")):
+        return _rig_from_opencv(text, source, path.stem, default_size)
+    if head.startswith("{"):
+        document = _parse_json(text, source)
+        if isinstance(document, dict) and "format" not in document and "camera_matrix" in document:
+            return _rig_from_opencv(text, source, path.stem, default_size)
+        return cameras_from_json_dict(document, source)
+    try:
+        document = tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, RecursionError) as error:
+        if re.search(r"^\s*camera_matrix\s*:", text, flags=re.MULTILINE):
+            return _rig_from_opencv(text, source, path.stem, default_size)  # OpenCV YAML without its header
+        raise InputError(f"{source}: not soma cameras JSON, OpenCV YAML, or valid TOML ({error})") from None
+    return _rig_from_calibration_toml(document, source)
+
+
+def save_cameras(path: str | Path, rig: CameraRig) -> None:
+    """Write `rig` as soma cameras JSON (atomically: a reader never sees a half-written file)."""
+    path = Path(path)
+    text = _json_text(cameras_to_json_dict(rig)) + "\n"
+    temporary = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
+    try:
+        with open(temporary, "x", encoding="utf-8") as stream:
+            stream.write(text)
+        os.replace(temporary, path)
+    except OSError as error:
+        temporary.unlink(missing_ok=True)
+        raise InputError(f"{path}: cannot write: {error.strerror or error}") from None
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
+def cameras_to_json_dict(rig: CameraRig) -> dict:
+    """The soma cameras JSON document of `rig`, as plain dicts, lists, floats and ints."""
+    cameras = []
+    for camera in rig.cameras:
+        entry = {
+            "name": camera.name,
+            "size": [int(camera.width), int(camera.height)],
+            "K": camera.K.tolist(),
+            "dist": camera.dist.tolist(),
+            "R": camera.R.tolist(),
+            "t": camera.t.tolist(),
+        }
+        if camera.fps is not None:
+            entry["fps"] = float(camera.fps)
+        cameras.append(entry)
+    return {"format": FORMAT_NAME, "version": FORMAT_VERSION, "cameras": cameras,
+            "world": {"up": rig.up, "units": "m"}}
+
+
+def cameras_from_json_dict(document, source: str) -> CameraRig:
+    """Parse a soma cameras JSON document (already decoded); `source` names it in error messages."""
+    if not isinstance(document, dict):
+        raise InputError(f"{source}: expected a JSON object with \"format\": \"{FORMAT_NAME}\", got {_describe(document)}")
+    if "format" not in document:
+        raise InputError(f"{source}: not a soma cameras file (no \"format\": \"{FORMAT_NAME}\" field)")
+    if document["format"] != FORMAT_NAME:
+        raise InputError(f"{source}: format is {_describe(document['format'])}; expected \"{FORMAT_NAME}\"")
+    version = document.get("version")
+    if type(version) is not int:
+        raise InputError(f"{source}: \"version\" must be the integer {FORMAT_VERSION}, got {_describe(version)}")
+    if version > FORMAT_VERSION:
+        raise InputError(f"{source}: version {version} is newer than this soma reads ({FORMAT_VERSION}); upgrade soma")
+    if version < 1:
+        raise InputError(f"{source}: version {version} is not a valid version (expected {FORMAT_VERSION})")
+    up = _parse_world(document.get("world"), source)
+    entries = document.get("cameras")
+    if not isinstance(entries, list) or not entries:
+        raise InputError(f"{source}: \"cameras\" must be a non-empty array of camera objects, got {_describe(entries)}")
+    cameras = []
+    for position, entry in enumerate(entries):
+        label = _label(entry.get("name") if isinstance(entry, dict) else None, position)
+        try:
+            cameras.append(_camera_from_json(entry))
+        except _Problem as problem:
+            raise InputError(f"{source}: camera {label}: {problem}") from None
+    return CameraRig(tuple(cameras), up=up, source=source)
+
+
+# --- soma JSON ----------------------------------------------------------------------------------
+
+
+def _parse_json(text: str, source: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as error:
+        raise InputError(f"{source}:{error.lineno}: not valid JSON: {error.msg} (column {error.colno})") from None
+    except RecursionError:
+        raise InputError(f"{source}: JSON nested too deeply") from None
+
+
+def _parse_world(world, source: str) -> str | None:
+    if world is None:
+        return None
+    if not isinstance(world, dict):
+        raise InputError(f"{source}: \"world\" must be an object like {{\"up\": \"z\", \"units\": \"m\"}}, got {_describe(world)}")
+    units = world.get("units", "m")
+    if units != "m":
+        raise InputError(f"{source}: world units are {_describe(units)}; soma works in metres: "
+                         "give t in metres and \"units\": \"m\"")
+    up = world.get("up")
+    if up is not None and up not in ("y", "z"):
+        raise InputError(f"{source}: world up is {_describe(up)}; it must be \"y\", \"z\" or null")
+    return up
+
+
+def _camera_from_json(entry) -> Camera:
+    if not isinstance(entry, dict):
+        raise _Problem(f"must be an object with name, size, K, dist, R, t; got {_describe(entry)}")
+    for field in ("name", "size", "K", "dist", "R", "t"):
+        if field not in entry:
+            raise _Problem(f"missing \"{field}\"")
+    name = entry["name"]
+    if not isinstance(name, str) or not name.strip():
+        raise _Problem(f"\"name\" must be a non-empty string, got {_describe(name)}")
+    width, height = _image_size(entry["size"], "size")
+    fps = entry.get("fps")
+    if fps is not None:
+        fps = _number(fps, "fps")
+    return Camera(
+        name=name, width=width, height=height,
+        K=_array(entry["K"], (3, 3), "K"),
+        dist=_array(entry["dist"], (None,), "dist"),
+        R=_array(entry["R"], (3, 3), "R"),
+        t=_array(entry["t"], (3,), "t"),
+        fps=fps,
+    )
+
+
+def _json_text(value, indent: int = 0) -> str:
+    """JSON with one line per matrix row (json.dumps(indent=2) puts every number on its own line)."""
+    pad, inner = " " * indent, " " * (indent + 2)
+    if isinstance(value, dict):
+        if not value:
+            return "{}"
+        items = [f"{inner}{json.dumps(key)}: {_json_text(item, indent + 2)}" for key, item in value.items()]
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    if isinstance(value, list):
+        if all(not isinstance(item, (dict, list)) for item in value):
+            return "[" + ", ".join(json.dumps(item, allow_nan=False) for item in value) + "]"
+        return "[\n" + ",\n".join(inner + _json_text(item, indent + 2) for item in value) + "\n" + pad + "]"
+    return json.dumps(value, allow_nan=False)
+
+
+# --- calibration TOML ---------------------------------------------------------------------------
+
+
+def _rig_from_calibration_toml(document: dict, source: str) -> CameraRig:
+    from soma_cli.runtime import log
+
+    if "cameras" in document:
+        tables = document["cameras"]
+        if not isinstance(tables, dict):
+            raise InputError(f"{source}: \"cameras\" must be a table of camera tables ([cameras.NAME]), "
+                             f"got {_describe(tables)}")
+    else:
+        tables = document
+    keys = [key for key, table in tables.items()
+            if isinstance(table, dict) and any(k in table for k in _TOML_CAMERA_KEYS)]
+    if not keys:
+        raise InputError(f"{source}: no camera tables (expected [cam_N] or [cameras.N] tables with "
+                         "matrix, distortions, rotation, translation, size)")
+    cameras = []
+    for key in sorted(keys, key=_natural_key):
+        table = tables[key]
+        label = _label(table.get("name", key), key)
+        try:
+            if table.get("ignore", False) is True:
+                log.warn(f"{source}: camera {label}: skipped (ignore = true)")
+                continue
+            cameras.append(_camera_from_toml(table, key))
+        except _Problem as problem:
+            raise InputError(f"{source}: camera {label}: {problem}") from None
+    if not cameras:
+        raise InputError(f"{source}: every camera has ignore = true")
+    _warn_large_translation(cameras, source)
+    return CameraRig(tuple(cameras), up=None, source=source)
+
+
+def _camera_from_toml(table: dict, key: str) -> Camera:
+    for field in ("size", "matrix", "distortions", "rotation", "translation"):
+        if field not in table:
+            raise _Problem(f"missing \"{field}\"")
+    fisheye = table.get("fisheye", False)
+    if fisheye is True:
+        raise _Problem("fisheye = true: the fisheye lens model is not supported (only OpenCV's pinhole model)")
+    if fisheye is not False:
+        raise _Problem(f"\"fisheye\" must be true or false, got {_describe(fisheye)}")
+    name = table.get("name", key)
+    if not isinstance(name, str) or not name.strip():
+        raise _Problem(f"\"name\" must be a non-empty string, got {_describe(name)}")
+    width, height = _image_size(table["size"], "size")
+    fps = table.get("fps")
+    return Camera(
+        name=name, width=width, height=height,
+        K=_array(table["matrix"], (3, 3), "matrix"),
+        dist=_array(table["distortions"], (None,), "distortions"),
+        R=_rotation(table["rotation"], "rotation"),
+        t=_array(table["translation"], (3,), "translation"),
+        fps=None if fps is None else _number(fps, "fps"),
+    )
+
+
+def _natural_key(key: str) -> tuple:
+    """'cam_10' -> ('cam_', 10, ''): numbers compare as numbers (the split alternates text, number)."""
+    return tuple(int(part) if index % 2 else part for index, part in enumerate(re.split(r"(\d+)", key)))
+
+
+def _warn_large_translation(cameras: list[Camera], source: str) -> None:
+    from soma_cli.runtime import log
+
+    largest = max(float(np.max(np.abs(camera.t))) for camera in cameras)
+    if largest > _LARGE_TRANSLATION_M:
+        log.warn(f"{source}: translations up to {largest:g} are read as metres; "
+                 "if the calibration is in millimetres, convert it (soma works in metres)")
+
+
+# --- OpenCV FileStorage -------------------------------------------------------------------------
+
+
+def _rig_from_opencv(text: str, source: str, stem: str, default_size: tuple[int, int] | None) -> CameraRig:
+    import cv2
+
+    storage = cv2.FileStorage()
+    try:
+        storage.open(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
+        if not storage.isOpened() or not storage.root().isMap():
+            raise InputError(f"{source}: OpenCV read no entries from the file")
+        name = stem
+        name_node = storage.getNode("camera_name")
+        if not name_node.empty():
+            if not name_node.isString() or not name_node.string().strip():
+                raise InputError(f"{source}: camera_name must be a non-empty string")
+            name = name_node.string()
+        label = _label(name, stem)
+        try:
+            camera = _camera_from_opencv(storage, name, default_size)
+        except _Problem as problem:
+            raise InputError(f"{source}: camera {label}: {problem}") from None
+    except cv2.error as error:
+        raise InputError(f"{source}: OpenCV could not read it: {_opencv_message(error)}") from None
+    finally:
+        storage.release()
+    _warn_large_translation([camera], source)
+    return CameraRig((camera,), up=None, source=source)
+
+
+def _camera_from_opencv(storage, name: str, default_size: tuple[int, int] | None) -> Camera:
+    K = _opencv_matrix(storage, "camera_matrix", required=True)
+    dist = _opencv_matrix(storage, "distortion_coefficients", required=True)
+    if K.shape != (3, 3):
+        raise _Problem(f"camera_matrix is {K.shape[0]}x{K.shape[1]}; it must be 3x3")
+    if dist.ndim != 2 or 1 not in dist.shape:
+        raise _Problem(f"distortion_coefficients is {dist.shape[0]}x{dist.shape[1]}; it must be one row or column")
+    dist = dist.ravel()
+    if dist.size in (12, 14) and not np.any(dist[8:]):
+        dist = dist[:8]  # thin-prism / tilt terms that are all zero: the same model
+    width_node, height_node = storage.getNode("image_width"), storage.getNode("image_height")
+    if width_node.empty() and height_node.empty():
+        if default_size is None:
+            raise _Problem("no image_width/image_height in the file; give the image size")
+        width, height = _image_size(list(default_size), "the given image size")
+    else:
+        if not (width_node.isInt() and height_node.isInt()):
+            raise _Problem("image_width and image_height must both be integers")
+        width, height = int(width_node.real()), int(height_node.real())
+    R_node_given = not storage.getNode("R").empty()
+    T_node_given = not storage.getNode("T").empty()
+    if R_node_given != T_node_given:
+        raise _Problem("R and T must be given together (world -> camera) or not at all")
+    if R_node_given:
+        R = _opencv_matrix(storage, "R", required=True)
+        T = _opencv_matrix(storage, "T", required=True)
+        if R.size == 3:
+            R = axis_angle_to_matrix(R.ravel())
+        elif R.shape != (3, 3):
+            raise _Problem(f"R is {R.shape[0]}x{R.shape[1]}; it must be 3x3 or a Rodrigues vector of 3")
+        if T.size != 3:
+            raise _Problem(f"T has {T.size} values; it must have 3")
+        T = T.ravel()
+    else:
+        R, T = np.eye(3), np.zeros(3)
+    return Camera(name=name, width=width, height=height, K=K, dist=dist, R=R, t=T)
+
+
+def _opencv_matrix(storage, key: str, required: bool) -> np.ndarray | None:
+    node = storage.getNode(key)
+    if node.empty():
+        if required:
+            raise _Problem(f"missing {key}")
+        return None
+    matrix = node.mat() if node.isMap() else None
+    if matrix is None:
+        raise _Problem(f"{key} must be an OpenCV matrix (!!opencv-matrix with rows, cols, dt, data)")
+    matrix = np.asarray(matrix, dtype=np.float64)
+    if matrix.ndim != 2:
+        raise _Problem(f"{key} must be a one-channel matrix")
+    return matrix
+
+
+def _opencv_message(error) -> str:
+    text = " ".join(str(error).split())
+    match = re.search(r"error: \(-?\d+:([^)]*)\) (.*)", text)
+    return f"{match.group(1)}: {match.group(2)}" if match else text
+
+
+# --- field helpers ------------------------------------------------------------------------------
+
+
+def _array(value, shape: tuple, what: str) -> np.ndarray:
+    """Nested lists of numbers of exactly `shape` (None = any length) -> float64 array."""
+
+    def walk(item, dims):
+        if not dims:
+            return _number(item, what)
+        if not isinstance(item, list) or (dims[0] is not None and len(item) != dims[0]):
+            raise ValueError
+        return [walk(element, dims[1:]) for element in item]
+
+    try:
+        return np.array(walk(value, shape), dtype=np.float64)
+    except ValueError:
+        expected = "a list of numbers" if shape == (None,) else f"a {'x'.join(map(str, shape))} array of numbers"
+        raise _Problem(f"\"{what}\" must be {expected}, got {_describe(value)}") from None
+
+
+def _number(value, what: str) -> float:
+    if type(value) not in (int, float):
+        raise _Problem(f"\"{what}\" must contain numbers, got {_describe(value)}")
+    try:
+        number = float(value)
+    except OverflowError:
+        raise _Problem(f"\"{what}\" has a number too large for a float") from None
+    if not math.isfinite(number):
+        raise _Problem(f"\"{what}\" has NaN or infinite values")
+    return number
+
+
+def _image_size(value, what: str) -> tuple[int, int]:
+    if not isinstance(value, list) or len(value) != 2:
+        raise _Problem(f"\"{what}\" must be [width, height] in pixels, got {_describe(value)}")
+    sizes = []
+    for item in value:
+        if type(item) is int:
+            size = item
+        else:  # Pose2Sim writes sizes as floats (1088.0)
+            number = _number(item, what)
+            size = int(number) if number == int(number) else 0
+        if size <= 0:
+            raise _Problem(f"\"{what}\" must be two positive whole numbers of pixels, got {_describe(value)}")
+        sizes.append(size)
+    return sizes[0], sizes[1]
+
+
+def _rotation(value, what: str) -> np.ndarray:
+    if isinstance(value, list) and len(value) == 3 and all(not isinstance(item, list) for item in value):
+        return axis_angle_to_matrix(_array(value, (3,), what))
+    if isinstance(value, list) and len(value) == 3:
+        return _array(value, (3, 3), what)
+    raise _Problem(f"\"{what}\" must be a Rodrigues vector [rx, ry, rz] or a 3x3 matrix, got {_describe(value)}")
+
+
+def _label(name, fallback) -> str:
+    """How a camera is named in messages: its name when that is a usable string, else its position/key."""
+    if isinstance(name, str) and name.strip():
+        return name if len(name) <= 40 else name[:37] + "..."
+    return f"#{fallback}" if isinstance(fallback, int) else str(fallback)
+
+
+def _describe(value, limit: int = 60) -> str:
+    """A short one-line rendering of a value for an error message."""
+    try:
+        text = json.dumps(value, allow_nan=True, default=str)
+    except (TypeError, ValueError, RecursionError):
+        text = repr(value)
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."

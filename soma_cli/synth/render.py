@@ -1,0 +1,559 @@
+"""The renderer of soma: textured, shaded, lens-distorted images of a triangle mesh seen by an OpenCV camera.
+
+One renderer for the whole codebase (synthetic capture videos, mesh previews). It rasterises with OpenCV 5's
+`cv2.triangleRasterize` and textures by `cv2.remap`, so it needs no GPU and no OpenGL context.
+
+Conventions (verified by tests/test_synth_render.py):
+- Cameras are OpenCV: `x_cam = R @ x_world + t`; pixel `(u, v) = K x_cam / z` then the distortion model
+  (k1 k2 p1 p2 [k3 [k4 k5 k6]]); pixel centres sit at integer coordinates, (0, 0) is the centre of the top-left
+  pixel. A camera is anything `camera_arrays` understands (the shared camera type, a mapping with the keys
+  K, dist, R, t, width, height, or the tuple of those six).
+- Atlas UVs are per face corner, u normalised by the atlas width and v by its height, v up:
+  column = u * W_atlas - 0.5, row = (1 - v) * H_atlas - 0.5.
+- Images are uint8 (H, W, C) in the caller's channel order (OpenCV files are BGR); depth is camera-space z in
+  metres, +inf where no surface is seen.
+
+How an image is made (numbered as in `_render_surface`):
+1. `cv2.triangleRasterize` works in an OpenGL-like camera frame (y up, looking down -z) with a symmetric
+   frustum of vertical field of view fovY, and samples pixel centres at half-integer screen positions. Any
+   pinhole K folds into its `world2cam` matrix: with f = fy, fovY = 2 atan(H / 2 / f) and
+   A = [[fx/f, s/f, (cx - W/2 + 0.5)/f], [0, 1, (cy - H/2 + 0.5)/f], [0, 0, 1]],
+   world2cam = diag(1, -1, -1) A [R | t]; screen x = u + 0.5, so coverage and interpolation happen at the
+   OpenCV pixel centres. Per-vertex colours are interpolated perspective-correctly, so colours
+   (u, v, shading) on a seam-split (unindexed) vertex list give an exact per-pixel atlas coordinate.
+2. Lens distortion is not a pinhole: the mesh is rendered by the ideal pinhole camera on a canvas large
+   enough to hold the undistorted position of every image pixel, and each image pixel then reads the
+   canvas at its undistorted position (`cv2.remap`). The per-camera map is computed once with
+   `cv2.undistortPoints` iterated to convergence and cached.
+3. The atlas is sampled with trilinear mip-mapping (level from the screen-space derivatives of the UV
+   buffer): a camera pixel covers several atlas texels, and point sampling would alias the markers.
+Near-plane clipping does not exist in the rasteriser: faces with a vertex closer than `MIN_DEPTH_M` to the
+camera plane (or behind it) are dropped; nothing of a studio subject is that close.
+
+Functions take plain arrays and return arrays, so they can be sent to spawn-context worker processes
+(fork after OpenCV's threads have started deadlocks). The heavy import (cv2) happens inside the functions.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+MIN_DEPTH_M = 0.01
+"""Faces with a vertex nearer than this to the camera plane (or behind it) are not drawn."""
+
+DEFAULT_BACKGROUND = (64, 64, 64)
+DEFAULT_AMBIENT = 0.35
+
+_REMAP_ROW = 4096  # cv2.remap refuses maps with a side >= SHRT_MAX: long gathers are folded into rows of this
+
+
+# ----------------------------------------------------------------------------------------------- cameras
+
+
+def camera_arrays(camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, int]:
+    """The six numbers of an OpenCV camera: K (3,3), dist (k,), R (3,3), t (3,), width, height.
+
+    `camera` is an object with attributes K, dist, R, t, width, height (R may be a Rodrigues vector (3,)),
+    a mapping with those keys, or the tuple (K, dist, R, t, width, height). `dist` may be empty (no
+    distortion) or hold 4, 5 or 8 coefficients.
+    """
+    import cv2
+
+    if isinstance(camera, Sequence) and not isinstance(camera, (str, bytes)) and len(camera) == 6:
+        K, dist, R, t, width, height = camera
+    else:
+        get = camera.get if isinstance(camera, Mapping) else lambda key, default=None: getattr(camera, key, default)
+        K, dist, R, t = get("K"), get("dist"), get("R"), get("t")
+        width, height = get("width"), get("height")
+        if width is None or height is None:
+            size = get("image_size", get("size"))
+            if size is not None:
+                width, height = size
+    if K is None or R is None or t is None or width is None or height is None:
+        raise ValueError("camera_arrays: a camera needs K, R, t, width and height")
+    K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+    dist = np.zeros(0) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape in ((3,), (3, 1), (1, 3)):
+        R = cv2.Rodrigues(R.reshape(3, 1))[0]
+    R = R.reshape(3, 3)
+    t = np.asarray(t, dtype=np.float64).reshape(3)
+    return K, dist, R, t, int(width), int(height)
+
+
+def world2cam_matrix(K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: int) -> tuple[np.ndarray, float]:
+    """`cv2.triangleRasterize`'s world2cam (4,4) and fovY (radians) that reproduce the pinhole (K, R, t).
+
+    f = fy; fovY = 2 atan(height / 2 / f);
+    A = [[fx/f, s/f, (cx - width/2 + 0.5)/f], [0, 1, (cy - height/2 + 0.5)/f], [0, 0, 1]];
+    world2cam = [[diag(1, -1, -1) A [R | t]], [0, 0, 0, 1]].
+    The rasteriser's screen x of a point is then its OpenCV pixel u + 0.5 (and the same for y after its flip),
+    i.e. it samples the OpenCV pixel centres.
+    """
+    f = K[1, 1]
+    A = np.array(
+        [
+            [K[0, 0] / f, K[0, 1] / f, (K[0, 2] - width / 2 + 0.5) / f],
+            [0.0, 1.0, (K[1, 2] - height / 2 + 0.5) / f],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+    M = np.diag([1.0, -1.0, -1.0]) @ A @ np.hstack([R, t.reshape(3, 1)])
+    return np.vstack([M, [0.0, 0.0, 0.0, 1.0]]), 2.0 * math.atan(height / 2.0 / f)
+
+
+def project_points(points: np.ndarray, camera) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels of world points through the camera, distortion included.
+
+    points: (P, 3) world -> (pixels (P, 2) float64, depth (P,) camera-space z). Points behind the camera keep
+    their (meaningless) pixel; test depth > 0.
+    """
+    import cv2
+
+    K, dist, R, t, _, _ = camera_arrays(camera)
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    depth = points @ R[2] + t[2]
+    if len(points) == 0:
+        return np.zeros((0, 2)), depth
+    pixels, _ = cv2.projectPoints(points, cv2.Rodrigues(R)[0], t, K, dist)
+    return pixels.reshape(-1, 2), depth
+
+
+@functools.lru_cache(maxsize=8)
+def _distortion_canvas(K_bytes: bytes, dist_bytes: bytes, width: int, height: int):
+    """Canvas pinhole camera and remap tables for a distorted camera (cached per camera, read-only arrays).
+
+    -> (K_canvas (3,3), canvas width, canvas height, map_x (H,W) float32, map_y (H,W) float32): image pixel
+    (row, col) reads the ideal-pinhole canvas at (map_y, map_x). The canvas keeps fx, fy and skew and shifts
+    the principal point so that it holds the undistorted position of every image pixel (2 px margin).
+    """
+    import cv2
+
+    K = np.frombuffer(K_bytes, dtype=np.float64).reshape(3, 3)
+    dist = np.frombuffer(dist_bytes, dtype=np.float64)
+    rows, cols = np.mgrid[0:height, 0:width].astype(np.float64)
+    pixels = np.stack([cols.ravel(), rows.ravel()], axis=1).reshape(-1, 1, 2)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9)
+    ideal = cv2.undistortPoints(pixels, K, dist, P=K, criteria=criteria).reshape(height, width, 2)
+    if not np.isfinite(ideal).all():
+        raise ValueError("distortion coefficients cannot be inverted over the image; check the camera's dist")
+    x0 = math.floor(float(ideal[..., 0].min())) - 2
+    y0 = math.floor(float(ideal[..., 1].min())) - 2
+    canvas_width = math.ceil(float(ideal[..., 0].max())) - x0 + 3
+    canvas_height = math.ceil(float(ideal[..., 1].max())) - y0 + 3
+    if canvas_width > 3 * width or canvas_height > 3 * height:
+        raise ValueError(
+            f"distortion {dist.tolist()} sends the image corners {canvas_width}x{canvas_height} px wide; "
+            "such a lens is outside this renderer's pinhole-plus-remap model"
+        )
+    K_canvas = K.copy()
+    K_canvas[0, 2] -= x0
+    K_canvas[1, 2] -= y0
+    map_x = (ideal[..., 0] - x0).astype(np.float32)
+    map_y = (ideal[..., 1] - y0).astype(np.float32)
+    for array in (K_canvas, map_x, map_y):
+        array.setflags(write=False)
+    return K_canvas, canvas_width, canvas_height, map_x, map_y
+
+
+def _canvas(K: np.ndarray, dist: np.ndarray, width: int, height: int):
+    """(K_canvas, canvas width, canvas height, map_x | None, map_y | None); no maps when dist is all zero."""
+    if not np.any(dist):
+        return K, width, height, None, None
+    return _distortion_canvas(np.ascontiguousarray(K).tobytes(), np.ascontiguousarray(dist).tobytes(), width, height)
+
+
+# ----------------------------------------------------------------------------------------------- buffers
+
+
+def _remap_to_image(canvas: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
+    """Resample canvas buffers (Hc, Wc[, C]) float32, NaN where empty, at the image's undistorted positions.
+
+    Bilinear where all four neighbours hold surface; nearest where some do not, so silhouettes stay sharp
+    and no value is blended with the empty background.
+    """
+    import cv2
+
+    linear = cv2.remap(canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+    nearest = cv2.remap(canvas, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+    return np.where(np.isfinite(linear), linear, nearest)
+
+
+def _rasterize(
+    points_world: np.ndarray,
+    triangles: np.ndarray,
+    attributes: np.ndarray,
+    K: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    width: int,
+    height: int,
+    cull_back_faces: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ideal-pinhole raster of a triangle list.
+
+    points_world (V,3), triangles (F,3) int, attributes (V,3) (values in [0, 1] keep OpenCV's contract) ->
+    (attributes (H,W,3) float32, NaN where empty; inverse depth 1/z (H,W) float32, NaN where empty).
+    Inverse depth is returned because it is affine in screen space, so the distortion remap interpolates it
+    exactly on planes.
+    """
+    import cv2
+
+    points_world = np.asarray(points_world, dtype=np.float64)
+    triangles = np.asarray(triangles).reshape(-1, 3)
+    attribute_image = np.full((height, width, 3), np.nan, dtype=np.float32)
+    inverse_depth = np.full((height, width), np.nan, dtype=np.float32)
+    depth = points_world @ R[2] + t[2]
+    near_enough = (depth[triangles] >= MIN_DEPTH_M).all(axis=1)
+    triangles = triangles[near_enough]
+    if len(triangles) == 0:
+        return attribute_image, inverse_depth
+    used = depth[triangles]
+    # depth is stored through a [zNear, zFar] normalisation in float32: a tight range keeps it exact to ~1e-6
+    z_near = 0.99 * float(used.min())
+    z_far = 1.01 * float(used.max()) + 1e-3
+    depth_image = np.full((height, width), z_far, dtype=np.float32)
+    world2cam, fov_y = world2cam_matrix(K, R, t, width, height)
+    settings = cv2.TriangleRasterizeSettings().setShadingType(cv2.RASTERIZE_SHADING_SHADED)
+    # Measured: with this world2cam, RASTERIZE_CULLING_CW drops the faces whose counter-clockwise normal
+    # points away from the camera (back faces of an outward-oriented mesh) and keeps the others.
+    settings = settings.setCullingMode(cv2.RASTERIZE_CULLING_CW if cull_back_faces else cv2.RASTERIZE_CULLING_NONE)
+    attribute_image, depth_image = cv2.triangleRasterize(
+        np.ascontiguousarray(points_world, dtype=np.float32),
+        np.ascontiguousarray(triangles, dtype=np.int32),
+        np.ascontiguousarray(attributes, dtype=np.float32),
+        attribute_image,
+        depth_image,
+        world2cam,
+        fov_y,
+        z_near,
+        z_far,
+        settings,
+    )
+    covered = np.isfinite(attribute_image[..., 0])  # the depth buffer is rewritten everywhere: use the colours
+    inverse_depth[covered] = 1.0 / depth_image[covered]
+    return attribute_image, inverse_depth
+
+
+def _render_attributes(points_world, triangles, attributes, camera, cull_back_faces):
+    """Raster of per-vertex attributes in the distorted image.
+
+    -> (attributes (H,W,3) float32 NaN where empty, depth (H,W) float32 +inf where empty, mask (H,W) bool).
+    """
+    K, dist, R, t, width, height = camera_arrays(camera)
+    K_canvas, canvas_width, canvas_height, map_x, map_y = _canvas(K, dist, width, height)
+    attribute_image, inverse_depth = _rasterize(
+        points_world, triangles, attributes, K_canvas, R, t, canvas_width, canvas_height, cull_back_faces
+    )
+    if map_x is not None:
+        stacked = _remap_to_image(np.dstack([attribute_image, inverse_depth]), map_x, map_y)
+        attribute_image, inverse_depth = stacked[..., :3], stacked[..., 3]
+    mask = np.isfinite(inverse_depth) & np.isfinite(attribute_image).all(axis=2)
+    depth = np.full(mask.shape, np.inf, dtype=np.float32)
+    depth[mask] = 1.0 / inverse_depth[mask]
+    attribute_image[~mask] = np.nan
+    return np.ascontiguousarray(attribute_image), depth, mask
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals: vertices (N,3), faces (F,3) counter-clockwise outward -> (N,3)."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces)
+    corners = vertices[faces]
+    face_normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])  # length = 2 area
+    normals = np.zeros_like(vertices)
+    for corner in range(3):
+        np.add.at(normals, faces[:, corner], face_normals)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return normals / np.where(length > 0, length, 1.0)
+
+
+def lambert_shading(vertices, normals, camera, light_dir=None, ambient: float = DEFAULT_AMBIENT) -> np.ndarray:
+    """Per-vertex Lambert factor ambient + (1 - ambient) max(0, n . l), in [0, 1]: (N,3), (N,3) -> (N,).
+
+    light_dir: a world direction pointing from the surface towards a distant light; None puts a point light
+    at the camera centre (l = unit vector from each vertex to the camera), so every visible surface is lit.
+    """
+    _, _, R, t, _, _ = camera_arrays(camera)
+    vertices = np.asarray(vertices, dtype=np.float64)
+    if light_dir is None:
+        towards_light = -R.T @ t - vertices
+        towards_light /= np.maximum(np.linalg.norm(towards_light, axis=1, keepdims=True), 1e-12)
+    else:
+        towards_light = np.asarray(light_dir, dtype=np.float64).reshape(1, 3)
+        towards_light = towards_light / np.linalg.norm(towards_light)
+    cosine = np.clip(np.sum(np.asarray(normals) * towards_light, axis=1), 0.0, 1.0)
+    return ambient + (1.0 - ambient) * cosine
+
+
+# ----------------------------------------------------------------------------------------------- texturing
+
+
+def _surface_buffers(vertices, faces, corner_uv, shading, camera, cull_back_faces):
+    """Seam-split raster: (uv01 (H,W,2) normalised atlas coordinates, shading (H,W), depth (H,W), mask)."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    corner_uv = np.asarray(corner_uv, dtype=np.float64).reshape(len(faces), 3, 2)
+    # per-face-corner UVs: every face gets its own three vertices, so seams separate cleanly
+    split_points = vertices[faces].reshape(-1, 3)
+    attributes = np.empty((len(split_points), 3), dtype=np.float32)
+    attributes[:, :2] = corner_uv.reshape(-1, 2)
+    attributes[:, 2] = 1.0 if shading is None else np.asarray(shading, dtype=np.float64)[faces].reshape(-1)
+    triangles = np.arange(len(split_points), dtype=np.int32).reshape(-1, 3)
+    attribute_image, depth, mask = _render_attributes(split_points, triangles, attributes, camera, cull_back_faces)
+    return attribute_image[..., :2], attribute_image[..., 2], depth, mask
+
+
+def _atlas_pixels(uv01: np.ndarray, atlas_width: int, atlas_height: int) -> np.ndarray:
+    """(..., 2) normalised atlas coordinates (v up) -> (..., 2) atlas pixel (column, row)."""
+    pixels = np.empty_like(uv01)
+    pixels[..., 0] = uv01[..., 0] * atlas_width - 0.5
+    pixels[..., 1] = (1.0 - uv01[..., 1]) * atlas_height - 0.5
+    return pixels
+
+
+def render_uv_buffer(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    corner_uv: np.ndarray,
+    camera,
+    *,
+    atlas_size: tuple[int, int],
+    cull_back_faces: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which atlas pixel every image pixel sees.
+
+    vertices (N,3) world metres, faces (F,3) int, corner_uv (F,3,2) normalised per-face-corner UVs (v up),
+    atlas_size (width, height) -> (uv (H,W,2) float32 atlas pixel (column, row), NaN where no surface;
+    depth (H,W) float32 camera-space z in metres, +inf where no surface; mask (H,W) bool).
+    The buffers are in the camera's distorted image, so they line up with `project_points`.
+    """
+    uv01, _, depth, mask = _surface_buffers(vertices, faces, corner_uv, None, camera, cull_back_faces)
+    return _atlas_pixels(uv01, int(atlas_size[0]), int(atlas_size[1])), depth, mask
+
+
+def atlas_pyramid(atlas_image: np.ndarray, min_size: int = 8) -> tuple[np.ndarray, ...]:
+    """Mip levels of a texture atlas: level 0 is the image, each next level `cv2.pyrDown` of the previous one
+    (Gaussian 5x5 then every second pixel), down to a side of `min_size`. Pass the result to `render_textured`
+    in place of the atlas to build it once for many frames."""
+    import cv2
+
+    levels = [np.ascontiguousarray(atlas_image)]
+    while min(levels[-1].shape[:2]) >= 2 * min_size:
+        levels.append(cv2.pyrDown(levels[-1]))
+    return tuple(levels)
+
+
+def _smaller_difference(values: np.ndarray, axis: int) -> np.ndarray:
+    """Per-pixel derivative along an image axis: of the forward and backward differences, the smaller one, so a
+    jump across an atlas seam or a silhouette does not count as texture minification. (H,W,C) -> (H,W,C)."""
+    forward = np.diff(values, axis=axis, append=np.nan)
+    backward = np.diff(values, axis=axis, prepend=np.nan)
+    forward = np.where(np.isfinite(forward), forward, np.inf)
+    backward = np.where(np.isfinite(backward), backward, np.inf)
+    smaller = np.where(np.abs(forward).max(axis=-1, keepdims=True) <= np.abs(backward).max(axis=-1, keepdims=True), forward, backward)
+    return np.where(np.isfinite(smaller), smaller, 0.0)
+
+
+def _mip_level(uv_px: np.ndarray) -> np.ndarray:
+    """Texture level of detail log2(texels per pixel), >= 0: uv_px (H,W,2) atlas pixels -> (H,W) float32.
+
+    The footprint is the longer of the two screen-axis derivative vectors (the usual isotropic mip choice: it
+    blurs along the shorter axis on oblique surfaces rather than aliasing along the longer one)."""
+    along_x = _smaller_difference(uv_px, axis=1)
+    along_y = _smaller_difference(uv_px, axis=0)
+    footprint = np.sqrt(np.maximum((along_x**2).sum(axis=-1), (along_y**2).sum(axis=-1)))
+    return np.log2(np.maximum(footprint, 1.0)).astype(np.float32)
+
+
+def _sample(image: np.ndarray, columns: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Bilinear samples of image (h,w[,C]) at pixel positions (n,) -> (n, C) float32 (edges replicated)."""
+    import cv2
+
+    n = len(columns)
+    padded = -(-n // _REMAP_ROW) * _REMAP_ROW
+    map_x = np.zeros(padded, dtype=np.float32)
+    map_y = np.zeros(padded, dtype=np.float32)
+    map_x[:n] = columns
+    map_y[:n] = rows
+    sampled = cv2.remap(
+        image, map_x.reshape(-1, _REMAP_ROW), map_y.reshape(-1, _REMAP_ROW), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
+    return sampled.reshape(padded, -1)[:n].astype(np.float32)
+
+
+def sample_atlas(pyramid: Sequence[np.ndarray], uv_px: np.ndarray, level: np.ndarray) -> np.ndarray:
+    """Trilinear texture lookup: pyramid from `atlas_pyramid`, uv_px (n,2) level-0 pixels (column, row),
+    level (n,) level of detail -> (n, C) float32 colours (0-255 for uint8 atlases).
+
+    A level-0 position x is at (x + 0.5) / 2^k - 0.5 in level k (pyrDown halves about pixel edges)."""
+    level = np.clip(np.asarray(level, dtype=np.float64), 0.0, len(pyramid) - 1.0)
+    lower = np.floor(level).astype(np.int64)
+    fraction = level - lower
+    channels = 1 if pyramid[0].ndim == 2 else pyramid[0].shape[2]
+    colours = np.zeros((len(uv_px), channels), dtype=np.float32)
+    for k, image in enumerate(pyramid):
+        weight = np.where(lower == k, 1.0 - fraction, 0.0) + np.where(lower + 1 == k, fraction, 0.0)
+        chosen = np.flatnonzero(weight > 0)
+        if len(chosen) == 0:
+            continue
+        scale = 0.5**k
+        columns = (uv_px[chosen, 0] + 0.5) * scale - 0.5
+        rows = (uv_px[chosen, 1] + 0.5) * scale - 0.5
+        colours[chosen] += weight[chosen, None].astype(np.float32) * _sample(image, columns, rows)
+    return colours
+
+
+def _background_image(background, height: int, width: int, channels: int) -> np.ndarray:
+    """A (H,W,C) float32 canvas from a colour (C,) or an image (H,W,C)."""
+    background = np.asarray(background, dtype=np.float32)
+    if background.ndim == 3 or (background.ndim == 2 and channels == 1 and background.shape == (height, width)):
+        if background.shape[:2] != (height, width):
+            raise ValueError(f"background image is {background.shape[1]}x{background.shape[0]}, camera is {width}x{height}")
+        return background.reshape(height, width, -1).copy()
+    return np.broadcast_to(np.resize(background, channels), (height, width, channels)).copy()
+
+
+def render_textured(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    corner_uv: np.ndarray,
+    atlas,
+    camera,
+    *,
+    light_dir=None,
+    ambient: float = DEFAULT_AMBIENT,
+    background=DEFAULT_BACKGROUND,
+    normals: np.ndarray | None = None,
+    cull_back_faces: bool = False,
+) -> np.ndarray:
+    """Image of a textured, Lambert-shaded mesh through a distorted camera.
+
+    vertices (N,3) world metres, faces (F,3) int (counter-clockwise seen from outside), corner_uv (F,3,2)
+    normalised per-face-corner UVs (v up), atlas: texture image (Ha,Wa[,C]) uint8 or its `atlas_pyramid`
+    -> (H,W,C) uint8 in the atlas's channel order.
+    Shading: per-vertex `lambert_shading` (normals: (N,3), default area-weighted `vertex_normals`, so the
+    shading is smooth across UV seams), interpolated over faces and multiplied into the texture.
+    background: a colour (C,) 0-255 or an image (H,W,C). Silhouettes are not anti-aliased (use `degrade`).
+    """
+    pyramid = tuple(atlas) if isinstance(atlas, (tuple, list)) else atlas_pyramid(np.asarray(atlas))
+    atlas_height, atlas_width = pyramid[0].shape[:2]
+    channels = 1 if pyramid[0].ndim == 2 else pyramid[0].shape[2]
+    if normals is None:
+        normals = vertex_normals(vertices, faces)
+    shading = lambert_shading(vertices, normals, camera, light_dir, ambient)
+    uv01, shade, _, mask = _surface_buffers(vertices, faces, corner_uv, shading, camera, cull_back_faces)
+    uv_px = _atlas_pixels(uv01, atlas_width, atlas_height)
+    level = _mip_level(uv_px)
+    height, width = mask.shape
+    image = _background_image(background, height, width, channels)
+    colours = sample_atlas(pyramid, uv_px[mask], level[mask])
+    image[mask] = colours * shade[mask, None]
+    image = np.clip(np.rint(image), 0, 255).astype(np.uint8)
+    return image[..., 0] if pyramid[0].ndim == 2 else image
+
+
+def render_vertex_colours(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    colours: np.ndarray,
+    camera,
+    *,
+    light_dir=None,
+    ambient: float = DEFAULT_AMBIENT,
+    background=DEFAULT_BACKGROUND,
+    normals: np.ndarray | None = None,
+    cull_back_faces: bool = False,
+) -> np.ndarray:
+    """Image of a mesh with per-vertex colours (Gouraud-interpolated, Lambert-shaded; ambient=1 for flat colours).
+
+    vertices (N,3) world metres, faces (F,3) int, colours (N,3) uint8 0-255 or float 0-1 -> (H,W,3) uint8 in
+    the colours' channel order.
+    """
+    colours = np.asarray(colours)
+    colours01 = colours.astype(np.float64) / 255.0 if colours.dtype == np.uint8 else colours.astype(np.float64)
+    if normals is None:
+        normals = vertex_normals(vertices, faces)
+    shading = lambert_shading(vertices, normals, camera, light_dir, ambient)
+    attributes = np.clip(colours01.reshape(-1, 3) * shading[:, None], 0.0, 1.0)
+    colour_image, _, mask = _render_attributes(vertices, faces, attributes, camera, cull_back_faces)
+    height, width = mask.shape
+    image = _background_image(background, height, width, 3)
+    image[mask] = colour_image[mask] * 255.0
+    return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+
+
+# ----------------------------------------------------------------------------------------------- after the lens
+
+
+def degrade(
+    image: np.ndarray,
+    *,
+    blur_sigma_px: float = 0.7,
+    noise_sigma: float = 2.0,
+    motion_blur_px: float = 0.0,
+    motion_angle_deg: float = 0.0,
+    seed: int | np.random.Generator = 0,
+) -> np.ndarray:
+    """A camera's imperfections on a rendered image: (H,W[,C]) uint8 -> same shape uint8.
+
+    In the order light meets them: motion blur (a line kernel `motion_blur_px` long at `motion_angle_deg`
+    from the image x axis, 0 = none), optical blur (Gaussian, `blur_sigma_px`, 0 = none), sensor noise
+    (Gaussian, `noise_sigma` grey levels, independent per pixel and channel, drawn from `seed`).
+    """
+    import cv2
+
+    result = image.astype(np.float32)
+    if motion_blur_px > 1.0:
+        size = int(math.ceil(motion_blur_px)) | 1
+        kernel = np.zeros((size, size), dtype=np.float32)
+        centre = size // 2
+        angle = math.radians(motion_angle_deg)
+        offsets = np.linspace(-(motion_blur_px - 1) / 2, (motion_blur_px - 1) / 2, 4 * size)
+        columns = np.clip(np.rint(centre + offsets * math.cos(angle)).astype(int), 0, size - 1)
+        rows = np.clip(np.rint(centre + offsets * math.sin(angle)).astype(int), 0, size - 1)
+        np.add.at(kernel, (rows, columns), 1.0)
+        result = cv2.filter2D(result, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REPLICATE)
+    if blur_sigma_px > 0:
+        result = cv2.GaussianBlur(result, (0, 0), blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
+    if noise_sigma > 0:
+        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        result += rng.normal(0.0, noise_sigma, size=result.shape).astype(np.float32)
+    return np.clip(np.rint(result), 0, 255).astype(np.uint8)
+
+
+def visibility(points: np.ndarray, camera, depth_buffer: np.ndarray, tol: float = 0.01) -> np.ndarray:
+    """Which points a camera sees: points (P,3) world, depth_buffer (H,W) from `render_uv_buffer` -> (P,) bool.
+
+    Visible = in front of the camera (z >= MIN_DEPTH_M), projecting inside the image (pixel centres span
+    [-0.5, W-0.5] x [-0.5, H-0.5]) and not behind the rendered surface: z <= d + tol, with d the farthest of
+    the depth-buffer pixels around the projection (the 2x2 bilinear neighbourhood), so a point on the
+    surface itself is not hidden by the discretisation of a sloped surface; tol in metres.
+    """
+    pixels, depth = project_points(points, camera)
+    height, width = depth_buffer.shape
+    finite = np.isfinite(pixels).all(axis=1)
+    inside = (
+        finite
+        & (depth >= MIN_DEPTH_M)
+        & (pixels[:, 0] >= -0.5)
+        & (pixels[:, 0] <= width - 0.5)
+        & (pixels[:, 1] >= -0.5)
+        & (pixels[:, 1] <= height - 0.5)
+    )
+    visible = np.zeros(len(depth), dtype=bool)
+    if not inside.any():
+        return visible
+    column0 = np.clip(np.floor(pixels[inside, 0]).astype(np.int64), 0, width - 1)
+    row0 = np.clip(np.floor(pixels[inside, 1]).astype(np.int64), 0, height - 1)
+    column1 = np.minimum(column0 + 1, width - 1)
+    row1 = np.minimum(row0 + 1, height - 1)
+    surface = np.maximum.reduce(
+        [depth_buffer[row0, column0], depth_buffer[row0, column1], depth_buffer[row1, column0], depth_buffer[row1, column1]]
+    )
+    visible[inside] = depth[inside] <= surface + tol
+    return visible
