@@ -132,7 +132,8 @@ def inverse_residual(observed, points, weights, transforms, min_det: float = 1e-
     xp, points, weights, transforms = _inputs(points, weights, transforms)
     observed = as_float_array(xp, observed, like=transforms if xp is not np else None)
     if tuple(observed.shape) != (transforms.shape[0], weights.shape[0], 3):
-        raise ValueError(f"observed must be ({transforms.shape[0]}, {weights.shape[0]}, 3), got {tuple(observed.shape)}")
+        raise ValueError(f"observed must be ({transforms.shape[0]}, {weights.shape[0]}, 3), "
+                         f"got {tuple(observed.shape)}")
     out = []
     for chunk in _time_chunks(transforms.shape[0], weights.shape[0]):
         blended = _blend(weights, transforms[chunk])

@@ -117,7 +117,7 @@ def matrix_to_euler(matrix, order: str, degrees: bool = False):
 
     For R = R_i(a) R_j(b) R_k(c) with (i, j, k) the axes of `order` and e = +1 for a cyclic order
     (XYZ, YZX, ZXY), -1 otherwise: b = atan2(e R_ik, sqrt(R_ii^2 + R_ij^2)) in [-pi/2, pi/2],
-    a = atan2(-e R_jk, R_kk), c = atan2(-e R_ij, R_ii). At gimbal lock (|cos b| < 1e-9) a and c are not
+    a = atan2(-e R_jk, R_kk), c = atan2(-e R_ij, R_ii). At gimbal lock (|cos b| < 1e-14) a and c are not
     separable: c = 0 and a = atan2(e R_kj, R_jj), which reproduces the matrix exactly.
     """
     order = check_order(order)
@@ -129,7 +129,7 @@ def matrix_to_euler(matrix, order: str, degrees: bool = False):
     b = xp.arctan2(e * m[..., i, k], cos_b)
     a_regular = xp.arctan2(-e * m[..., j, k], m[..., k, k])
     c_regular = xp.arctan2(-e * m[..., i, j], m[..., i, i])
-    locked = cos_b < 1e-9
+    locked = cos_b < 1e-14
     a = xp.where(locked, xp.arctan2(e * m[..., k, j], m[..., j, j]), a_regular)
     c = xp.where(locked, xp.zeros_like(c_regular), c_regular)
     angles = xp.stack([a, b, c], axis=-1)

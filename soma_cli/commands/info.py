@@ -19,7 +19,7 @@ def info(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout instead of text."),
     positions: Optional[Path] = typer.Option(
         None, "--positions", metavar="OUT.csv",
-        help="BVH only: write the world position of every joint in every frame to OUT.csv (one row per frame, "
+        help="BVH only: write the world position of every joint and End Site (named PARENT_End) in every frame to OUT.csv (one row per frame, "
              "columns JOINT_x, JOINT_y, JOINT_z in file order, in the file's own units)."),
 ) -> None:
     """Describe a store (kind, arrays with shape, dtype, chunks and size on disk, attributes, inputs) or a

@@ -386,8 +386,7 @@ def parse_bvh(text: str, path: str = "<bvh>") -> Motion:
     lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
     if not text.strip():
         raise InputError(f"{path}:1: empty file; a BVH file starts with HIERARCHY")
-    motion_index = next((i for i, line in enumerate(lines) if line.split()[:1] and line.split()[0].upper() == "MOTION"),
-                        None)
+    motion_index = next((i for i, line in enumerate(lines) if line.split()[:1] == ["MOTION"]), None)
     hierarchy_lines = lines if motion_index is None else lines[:motion_index]
     skeleton = _parse_hierarchy(_Tokens(path, hierarchy_lines, None if motion_index is None else motion_index + 1))
     if motion_index is None:
@@ -436,8 +435,8 @@ def _parse_hierarchy(tokens: _Tokens) -> Skeleton:
         return tuple(chans)
 
     tokens.keyword("HIERARCHY")
-    line = tokens.keyword("ROOT")
-    stack = [joint_body(tokens.name("ROOT"), line, -1)]
+    root_line = tokens.keyword("ROOT")
+    stack = [joint_body(tokens.name("ROOT"), root_line, -1)]
     while stack:
         tok, line = tokens.next(f"JOINT, End Site or '}}' closing {names[stack[-1]]}")
         word = tok.upper()
@@ -470,7 +469,7 @@ def _parse_hierarchy(tokens: _Tokens) -> Skeleton:
     skeleton = Skeleton(names, np.array(parents, dtype=np.int64), np.array(offsets, dtype=np.float64), channels,
                         np.array(end_parents, dtype=np.int64), np.array(end_offsets, dtype=np.float64).reshape(-1, 3))
     if skeleton.n_channels == 0:
-        raise tokens.error(1, "the hierarchy declares no channels, so there is no motion to read")
+        raise tokens.error(root_line, "the hierarchy declares no channels, so there is no motion to read")
     return skeleton
 
 
@@ -478,7 +477,7 @@ def _parse_motion(path: str, lines: list[str], motion_index: int, n_channels: in
     def error(index: int, message: str) -> InputError:
         return InputError(f"{path}:{index + 1}: {message}")
 
-    if lines[motion_index].split() != [lines[motion_index].split()[0]]:
+    if len(lines[motion_index].split()) != 1:
         raise error(motion_index, "text after MOTION on its line; MOTION stands alone")
 
     def next_nonblank(i: int, what: str) -> int:
@@ -534,7 +533,8 @@ def _checked_values(data: list[str], first_index: int, n_frames: int, n_channels
         if len(rows) == n_frames:
             raise error(index, f"more frame lines than 'Frames: {n_frames}' says; fix the count or remove them")
         if len(tokens) != n_channels:
-            hint = " (truncated file?)" if offset == len(data) - 1 or not any(l.strip() for l in data[offset + 1:]) else ""
+            is_last = not any(rest.strip() for rest in data[offset + 1:])
+            hint = " (truncated file?)" if is_last else ""
             raise error(index, f"frame {len(rows) + 1} has {len(tokens)} values but the hierarchy declares "
                                f"{n_channels} channels{hint}")
         try:
