@@ -44,12 +44,12 @@ EXIT_STATUS = [
 ]
 
 ENVIRONMENT = [
-    ("SOMA_DEBUG", "Set to 1 to print the full traceback when a command fails, as --debug does."),
-    ("DASK_SCHEDULER_ADDRESS", "Address of a Dask scheduler (for example tcp://10.0.0.5:8786). The commands "
+    ("SOMA_DEBUG", "Set to 1 to print the full traceback when a command fails, as `--debug` does."),
+    ("DASK_SCHEDULER_ADDRESS", "Address of a Dask scheduler (for example `tcp://10.0.0.5:8786`). The commands "
                                "that run in parallel then send their work to that cluster instead of local "
-                               "processes; their --scheduler option, where given, takes precedence."),
+                               "processes; their `--scheduler` option, where given, takes precedence."),
     ("SOMA_NO_PROGRESS", "Set to any non-empty value to hide progress bars. Progress bars are drawn only when "
-                         "stderr is a terminal, and never with --quiet."),
+                         "stderr is a terminal, and never with `--quiet`."),
 ]
 
 PIPES = """
@@ -65,34 +65,34 @@ a command that takes several inputs). So commands compose in pipes,
     soma detect videos/ | soma triangulate | soma filter
 
 and an explicit argument always wins over stdin. With no argument and stdin a terminal, the command
-stops with exit status 2. soma-formats(5) describes the manifest line field by field.
+stops with exit status 2. `soma-formats`(5) describes the manifest line field by field.
 
-Outputs go to -o/--out where a command has it, else to a name derived from the input
-(videos/ gives videos.detections.zarr). A command never replaces an existing output without --force,
-and writes a store under a temporary name beside it, so an interrupted command leaves no store that
-looks finished.
+Outputs go to `-o`/`--out` where a command has it, else to a name derived from the input (`videos/`
+gives `videos.detections.zarr`). A command never replaces an existing output without `--force`, and it
+writes a store under a temporary name beside it, so an interrupted command leaves no store that looks
+finished.
 """
 
 COMPLETION = """
-Completion scripts for bash, zsh and fish are in the completions/ folder of the source tree (they are
-the output of _SOMA_COMPLETE=source_bash soma, and likewise source_zsh and source_fish). They ask soma
-itself what to complete, so they need soma on the PATH.
+Completion scripts for bash, zsh and fish are in the `completions/` folder of the source tree: they are
+what `_SOMA_COMPLETE=source_bash soma` prints (likewise `source_zsh` and `source_fish`). They ask soma
+itself what to complete, so they need `soma` on the PATH.
 
 bash
-    source completions/soma.bash from ~/.bashrc, or copy it to
-    ~/.local/share/bash-completion/completions/soma.
+    source `completions/soma.bash` from `~/.bashrc`, or copy it to
+    `~/.local/share/bash-completion/completions/soma`.
 zsh
-    source completions/soma.zsh from ~/.zshrc, after compinit.
+    source `completions/soma.zsh` from `~/.zshrc`, after compinit.
 fish
-    copy completions/soma.fish to ~/.config/fish/completions/.
+    copy `completions/soma.fish` to `~/.config/fish/completions/`.
 """
 
 
 # -- roff text ----------------------------------------------------------------------------------------
 
 _SPECIAL = {"\\": "\\e", "-": "\\-", "'": "\\(aq", "`": "\\(ga", "^": "\\(ha", "~": "\\(ti", "\t": " "}
-_BREAK_AFTER = "/_,.=:;|"
-_LONG_WORD = 40  # longer words get break points after _BREAK_AFTER, so no line is ever unbreakable
+_BREAK_AFTER = "/_,|"
+_LONG_WORD = 60  # longer words (wider than a .TP body at 80 columns) get break points after _BREAK_AFTER
 _SOFT_BREAK = "\x00"
 
 
@@ -176,7 +176,6 @@ def parse_markup(text: str) -> list[tuple[str, object]]:
 
 
 def _dedent(lines: list[str]) -> list[str]:
-    lines = [line for line in lines]
     if not lines:
         return []
     cut = min(_indent(line) for line in lines if line.strip())
@@ -224,13 +223,13 @@ def render_markup(text: str, *, nested: bool = False) -> list[str]:
 def _render_blocks(blocks, *, first_break: bool) -> list[str]:
     out: list[str] = []
     for i, (kind, payload) in enumerate(blocks):
-        if (i > 0 or first_break) and kind in ("para", "verbatim"):
-            out.append(".PP")
+        if i > 0 or first_break:
+            out.append(".PP")  # also ends the indent a list leaves in force
         if kind == "para":
             out.append(text_line(inline(payload)))
         elif kind == "verbatim":
             out.extend([".RS 4", ".nf"])
-            out.extend(text_line(escape(line)) if line.strip() else "" for line in payload)
+            out.extend("\\&" + escape(line) if line.startswith(".") else escape(line) for line in payload)
             out.extend([".fi", ".RE"])
         elif kind == "bullets":
             for item in payload:
@@ -238,9 +237,6 @@ def _render_blocks(blocks, *, first_break: bool) -> list[str]:
         elif kind == "defs":
             for term, definition in payload:
                 out.extend([".TP", text_line(bold(term.replace("`", ""))), text_line(inline(definition))])
-    # A list leaves an indent in force: end it so that what follows is not indented.
-    if blocks[-1][0] in ("bullets", "defs"):
-        out.append(".PP")
     return out
 
 
@@ -262,7 +258,8 @@ def page_header(name: str, section: int, summary: str, *, tables: bool = False) 
     lines += [
         f'.\\" {GENERATED}',
         f'.TH "{escape(name.upper())}" "{section}" "" "soma {escape(__version__)}" "{MANUAL}"',
-        ".nh",  # no hyphenation: option names and identifiers stay whole
+        ".nr HY 0",  # no hyphenation (HY is what groff's .YS restores): identifiers stay whole
+        ".nh",
         ".ad l",
         ".SH NAME",
         f"{escape(name)} \\- {escape(summary)}",
@@ -270,16 +267,17 @@ def page_header(name: str, section: int, summary: str, *, tables: bool = False) 
     return lines
 
 
-def definition_list(items: list[tuple[str, str]]) -> list[str]:
-    """(roff term, markup body) pairs -> .TP items."""
+def definition_list(items: list[tuple[str, list[str]]]) -> list[str]:
+    """(roff term, roff body lines) pairs -> .TP items."""
     out = []
     for term, body in items:
-        out.extend([".TP", text_line(term), *render_markup(body, nested=True)])
+        out.extend([".TP", text_line(term), *body])
     return out
 
 
 def exit_status_section() -> list[str]:
-    return [".SH EXIT STATUS", *definition_list([(bold(str(code)), text) for code, text in EXIT_STATUS])]
+    items = [(bold(str(code)), render_markup(text, nested=True)) for code, text in EXIT_STATUS]
+    return [".SH EXIT STATUS", *definition_list(items)]
 
 
 # -- the command tree ---------------------------------------------------------------------------------
@@ -373,12 +371,16 @@ def argument_name(param) -> str:
 def option_term(param, ctx) -> str:
     """The .TP tag of an option: "-o, --out PATH", "--color / --no-color"."""
     metavar = value_metavar(param, ctx)
-    names = ", ".join(bold(o) for o in param.opts)
+    names = ", ".join(bold(o) for o in _short_first(param.opts))
     if metavar:
         names += " " + metavar
     if param.secondary_opts:
-        names += " / " + ", ".join(bold(o) for o in param.secondary_opts)
+        names += " / " + ", ".join(bold(o) for o in _short_first(param.secondary_opts))
     return names
+
+
+def _short_first(opts) -> list[str]:
+    return sorted(opts, key=lambda o: len(o) - len(o.lstrip("-/+")))
 
 
 def _default_text(param, ctx) -> str | None:
@@ -413,6 +415,8 @@ def _default_text(param, ctx) -> str | None:
 
 def _range_text(param) -> str | None:
     low, high = getattr(param, "min", None), getattr(param, "max", None)
+    if getattr(param, "count", False) and low == 0 and high is None:
+        return None  # a count cannot be negative anyway
     if low is None and high is None and hasattr(getattr(param, "type", None), "min"):
         low, high = param.type.min, param.type.max
     if low is None and high is None:
@@ -424,13 +428,12 @@ def _range_text(param) -> str | None:
     return f"from {low} to {high}"
 
 
-def param_body(param, ctx) -> str:
-    """Markup: the help text, then what the parser adds (choices, default, range, repetition...)."""
-    help_text = inspect.cleandoc(param.help or "")
+def param_notes(param, ctx) -> list[str]:
+    """roff sentences for what the parser knows: choices, repetition, range, environment, default."""
     notes = []
     choices = _choices(param)
     if choices and (param.metavar or param.param_type_name == "argument"):
-        notes.append("One of: " + ", ".join(f"`{c}`" for c in choices) + ".")
+        notes.append("One of: " + ", ".join(bold(c) for c in choices) + ".")
     if param.param_type_name == "argument" and param.nargs == -1:
         notes.append("Any number of them may be given.")
     if getattr(param, "multiple", False):
@@ -439,24 +442,32 @@ def param_body(param, ctx) -> str:
         notes.append("May be repeated; each use counts one.")
     range_text = _range_text(param)
     if range_text:
-        notes.append(f"Range: {range_text}.")
+        notes.append(escape(f"Range: {range_text}."))
     envvar = param.envvar
     if envvar:
         names = [envvar] if isinstance(envvar, str) else list(envvar)
-        notes.append("Environment variable: " + ", ".join(f"`{n}`" for n in names) + ".")
+        notes.append("Environment variable: " + ", ".join(bold(n) for n in names) + ".")
     default = _default_text(param, ctx)
     if default is not None:
-        notes.append(f"Default: `{default}`.")
+        notes.append(f"Default: {bold(default)}.")
     if param.required and param.param_type_name == "option":
         notes.append("Required.")
     if param.param_type_name == "argument" and not param.required:
         notes.append("Optional.")
-    if notes:
-        # The notes join the help's last paragraph unless that is not a plain paragraph.
-        blocks = parse_markup(help_text)
-        sep = " " if blocks and blocks[-1][0] == "para" else "\n\n"
-        help_text = (help_text + sep if help_text else "") + " ".join(notes)
-    return help_text
+    return notes
+
+
+def param_lines(param, ctx) -> list[str]:
+    """The body of a parameter's .TP item: its help text, then the notes of param_notes."""
+    lines = render_markup(param.help or "", nested=True)
+    notes = " ".join(param_notes(param, ctx))
+    if not notes:
+        return lines
+    if not lines:
+        return [text_line(notes)]
+    if lines[-1] == ".RE":  # the help ends with a verbatim block or a list: a paragraph of its own
+        return [*lines[:-1], ".PP", text_line(notes), ".RE"]
+    return [*lines[:-1], lines[-1] + " " + notes]
 
 
 def synopsis_piece(param, ctx) -> str:
@@ -465,13 +476,13 @@ def synopsis_piece(param, ctx) -> str:
         if param.nargs == -1:
             name += "\\~..."
         return name if param.required else f"[{name}]"
-    opt = sorted(param.opts, key=len)[-1]  # the long form
+    opt = _short_first(param.opts)[-1]  # the long form
     piece = bold(opt)
     metavar = value_metavar(param, ctx)
     if metavar:
         piece += "\\~" + metavar.replace(" ", "\\~")
     if param.secondary_opts:
-        piece += "|" + bold(sorted(param.secondary_opts, key=len)[-1])
+        piece += "|" + bold(_short_first(param.secondary_opts)[-1])
     if getattr(param, "multiple", False) or getattr(param, "count", False):
         piece += "\\~..."
     return piece if param.required else f"[{piece}]"
@@ -494,18 +505,17 @@ def command_page(path: tuple[str, ...], command, ctx) -> str:
     pieces += [synopsis_piece(p, ctx) for p in arguments]
     if is_group(command):
         pieces.append(italic("COMMAND") + " [" + italic("ARGS") + "]...")
-    lines += [".SH SYNOPSIS", f".SY {PROG}", f"[{italic('global options')}] " + " ".join(bold(p) for p in path)]
-    lines += [text_line(p) for p in pieces]
-    lines.append(".YS")
+    lines += [".SH SYNOPSIS", f".SY {PROG}",
+              " ".join([f"[{italic('global options')}]", *(bold(p) for p in path), *pieces]), ".YS"]
     lines += [".SH DESCRIPTION", *render_markup(command.help or summary(command))]
     if getattr(command, "deprecated", False):
         lines += [".PP", "This command is deprecated."]
     if command.epilog:
         lines += [".PP", *render_markup(command.epilog)]
     if arguments:
-        lines += [".SH ARGUMENTS", *definition_list([(italic(argument_name(p)), param_body(p, ctx))
+        lines += [".SH ARGUMENTS", *definition_list([(italic(argument_name(p)), param_lines(p, ctx))
                                                     for p in arguments])]
-    lines += [".SH OPTIONS", *definition_list([(option_term(p, ctx), param_body(p, ctx)) for p in options])]
+    lines += [".SH OPTIONS", *definition_list([(option_term(p, ctx), param_lines(p, ctx)) for p in options])]
     lines += [".PP", f"The global options of {man_ref(PROG, 1)} (such as {bold('--quiet')} and "
               f"{bold('--debug')}) go before the command name."]
     if is_group(command):
@@ -519,7 +529,7 @@ def _command_list(command, ctx, path: tuple[str, ...]) -> list[str]:
     out = []
     for name, sub in subcommands(command, ctx):
         page = "-".join((PROG, *path, name))
-        out += [".TP", bold(name), *render_markup(summary(sub) + ".", nested=True), f"See {man_ref(page, 1)}."]
+        out += [".TP", bold(name), text_line(inline(summary(sub) + ".")), f"See {man_ref(page, 1)}."]
     return out
 
 
@@ -527,18 +537,19 @@ def main_page(command, ctx) -> str:
     """soma(1)."""
     lines = page_header(PROG, 1, first_sentence(command.help or "") or "the soma command line")
     options = visible_params(command, ctx, "option")
-    lines += [".SH SYNOPSIS", f".SY {PROG}"]
-    lines += [text_line(synopsis_piece(p, ctx)) for p in options if not _is_help_option(p, ctx)]
-    lines += [italic("COMMAND") + " [" + italic("ARGS") + "]...", ".YS"]
+    pieces = [synopsis_piece(p, ctx) for p in options if not _is_help_option(p, ctx)]
+    lines += [".SH SYNOPSIS", f".SY {PROG}", " ".join([*pieces, italic("COMMAND") + " [" + italic("ARGS") + "]..."]),
+              ".YS"]
     lines += [".SY " + PROG, italic("COMMAND") + " " + bold("--help"), ".YS"]
     lines += [".SH DESCRIPTION", *render_markup(command.help or "")]
     lines += [".SH OPTIONS",
               "These options go before the command name.",
-              *definition_list([(option_term(p, ctx), param_body(p, ctx)) for p in options])]
+              *definition_list([(option_term(p, ctx), param_lines(p, ctx)) for p in options])]
     lines += [".SH COMMANDS", *_command_list(command, ctx, ())]
     lines += [".SH PIPES", *render_markup(PIPES)]
     lines += exit_status_section()
-    lines += [".SH ENVIRONMENT", *definition_list([(bold(n), text) for n, text in ENVIRONMENT])]
+    lines += [".SH ENVIRONMENT",
+              *definition_list([(bold(n), render_markup(text, nested=True)) for n, text in ENVIRONMENT])]
     lines += [".SH SHELL COMPLETION", *render_markup(COMPLETION)]
     refs = [man_ref("-".join((PROG, *path)), 1) for path, _c, _x in walk(command, ctx)]
     lines += [".SH SEE ALSO", ", ".join([*refs, man_ref(PROG + "-formats", 5)])]
@@ -553,7 +564,7 @@ def table(header: list[str], rows: list[list[str]], *, wrap_last: bool = True) -
     """A tbl table: bold header, first column bold, the last column filled text (roff cells)."""
     cols = len(header)
     body_format = " ".join(["lB"] + ["l"] * (cols - 2) + ["lx" if wrap_last else "l"])
-    out = [".TS", "tab(\t);", " ".join(["lB"] * cols), body_format + ".", "\t".join(header), "_"]
+    out = [".TS", "tab(\t) nokeep;", " ".join(["lB"] * cols), body_format + ".", "\t".join(header), "_"]
     for row in rows:
         cells = list(row[:-1])
         last = row[-1]
@@ -607,10 +618,13 @@ def formats_page() -> str:
             lines += table(["attribute", "meaning"], [[escape(k), inline(v)] for k, v in schema.attrs.items()])
         else:
             lines += [".PP", "The schema requires no attributes beyond the root attributes."]
-    lines += [".SH JSON FORMATS"]
+    lines += [".SH JSON AND TEXT FORMATS"]
     for section in doc.json_format_sections():
         lines += [".SS " + escape(section.title), *render_markup(section.body)]
-    lines += [".SH SEE ALSO", f"{man_ref(PROG, 1)}, {man_ref(PROG + '-info', 1)}"]
+    from soma_cli.app import COMMANDS
+
+    refs = [man_ref(PROG, 1)] + [man_ref(f"{PROG}-info", 1) for name, _m, _f in COMMANDS if name == "info"]
+    lines += [".SH SEE ALSO", ", ".join(refs)]
     return "\n".join(lines) + "\n"
 
 
@@ -625,7 +639,8 @@ _INSTALL = {
 
 def completion_script(shell: str) -> str:
     """The script `_SOMA_COMPLETE=source_SHELL soma` prints, with a header saying where it comes from."""
-    env = {**os.environ, "_SOMA_COMPLETE": f"source_{shell}"}
+    path = os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])
+    env = {**os.environ, "_SOMA_COMPLETE": f"source_{shell}", "PYTHONPATH": path}
     result = subprocess.run([sys.executable, "-m", "soma_cli"], env=env, capture_output=True, text=True,
                             timeout=60)
     script = result.stdout.strip()
@@ -645,14 +660,19 @@ def completion_script(shell: str) -> str:
 
 # -- all files ----------------------------------------------------------------------------------------
 
-def render_all() -> dict[str, str]:
-    """Every generated file: relative path -> content."""
-    command = root_command()
+def command_pages(command) -> dict[str, str]:
+    """soma(1) and a page per subcommand of the click `command`: relative path -> roff."""
     ctx = make_context(command, PROG)
-    files = {"man/soma.1": main_page(command, ctx)}
+    files = {f"man/{PROG}.1": main_page(command, ctx)}
     for path, sub, sub_ctx in walk(command, ctx):
         files[f"man/{'-'.join((PROG, *path))}.1"] = command_page(path, sub, sub_ctx)
-    files["man/soma-formats.5"] = formats_page()
+    return files
+
+
+def render_all() -> dict[str, str]:
+    """Every generated file: relative path -> content."""
+    files = command_pages(root_command())
+    files[f"man/{PROG}-formats.5"] = formats_page()
     for shell in SHELLS:
         files[f"completions/soma.{shell}"] = completion_script(shell)
     return files

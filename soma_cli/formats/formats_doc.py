@@ -73,8 +73,8 @@ DESCRIPTION = """
 This page describes every file soma reads or writes on its own account: the zarr stores that pass
 results from one command to the next, the JSON files, and the manifest lines the commands print on
 stdout. It is the authority on these formats: where another document disagrees, this page is right.
-Files that soma reads in a standard format (video, images, BVH motion, OBJ/PLY/GLB meshes) follow those
-standards and are not described here.
+Standard formats that soma reads or writes (video, images, BVH motion, OBJ/PLY/GLB meshes) are not
+described here, only the conventions soma applies to them.
 
 Readers check what this page calls required and ignore what they do not know: a store may hold more
 arrays and attributes than its kind lists, and a JSON object more fields.
@@ -151,7 +151,8 @@ DIR/.NAME.old-XXXXXXXX
     and the old one is then deleted.
 
 So a crash never leaves a store at DIR/NAME that looks finished, and an existing output is replaced
-only with --force.
+only with --force. A command killed outright may leave DIR/.NAME.partial behind: the next run writing
+DIR/NAME deletes it, or continues it with --resume.
 """
 
 MANIFEST_DOC = f"""
