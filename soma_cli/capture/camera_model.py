@@ -286,7 +286,8 @@ def undistort_normalised(
     xy_distorted = np.asarray(xy_distorted, dtype=np.float64)
     _check_cameras_points(xy_distorted, None, "xy_distorted")
     xy = xy_distorted.copy()
-    done = ~np.all(np.isfinite(xy_distorted), axis=-1)  # NaN stays NaN and needs no iterations
+    missing = ~np.all(np.isfinite(xy_distorted), axis=-1)
+    done = missing.copy()  # missing points need no iterations
     failed = np.zeros_like(done)
     for _ in range(max_iterations + 1):
         distorted, J = _distort_with_jacobian(xy, dist, jacobian=True)
@@ -302,7 +303,7 @@ def undistort_normalised(
             step_x = (J[..., 1, 1] * residual[..., 0] - J[..., 0, 1] * residual[..., 1]) / determinant
             step_y = (J[..., 0, 0] * residual[..., 1] - J[..., 1, 0] * residual[..., 0]) / determinant
         xy = np.where(done[..., None], xy, xy - np.stack([step_x, step_y], axis=-1))
-    xy[failed | ~done] = np.nan
+    xy[missing | failed | ~done] = np.nan
     return xy
 
 

@@ -110,6 +110,7 @@ FORMAT_DOC = [("Cameras JSON", CAMERAS_JSON_FIELDS), ("Camera calibrations of ot
 __doc__ = f"{__doc__}\nCameras JSON\n{CAMERAS_JSON_FIELDS}\nCamera calibrations of other tools\n{CAMERA_IMPORT_FORMATS}"
 
 _TOML_CAMERA_KEYS = ("matrix", "distortions", "rotation", "translation", "size")
+_OPENCV_ONE_CHANNEL_TYPES = ("u", "c", "w", "s", "i", "f", "d", "h")
 _LARGE_TRANSLATION_M = 50.0  # a studio is smaller: bigger translations suggest millimetres
 
 
@@ -396,7 +397,7 @@ def _camera_from_opencv(storage, name: str, default_size: tuple[int, int] | None
     dist = _opencv_matrix(storage, "distortion_coefficients", required=True)
     if K.shape != (3, 3):
         raise _Problem(f"camera_matrix is {K.shape[0]}x{K.shape[1]}; it must be 3x3")
-    if dist.ndim != 2 or 1 not in dist.shape:
+    if 1 not in dist.shape:
         raise _Problem(f"distortion_coefficients is {dist.shape[0]}x{dist.shape[1]}; it must be one row or column")
     dist = dist.ravel()
     if dist.size in (12, 14) and not np.any(dist[8:]):
@@ -430,18 +431,29 @@ def _camera_from_opencv(storage, name: str, default_size: tuple[int, int] | None
 
 
 def _opencv_matrix(storage, key: str, required: bool) -> np.ndarray | None:
+    """An !!opencv-matrix node read field by field. FileNode.mat() is not used: in OpenCV 5.1 a matrix
+    node without `cols` (or with too few data values) makes it write past its buffer and corrupt the
+    heap, which aborts the process later."""
     node = storage.getNode(key)
     if node.empty():
         if required:
             raise _Problem(f"missing {key}")
         return None
-    matrix = node.mat() if node.isMap() else None
-    if matrix is None:
-        raise _Problem(f"{key} must be an OpenCV matrix (!!opencv-matrix with rows, cols, dt, data)")
-    matrix = np.asarray(matrix, dtype=np.float64)
-    if matrix.ndim != 2:
-        raise _Problem(f"{key} must be a one-channel matrix")
-    return matrix
+    malformed = _Problem(f"{key} must be an OpenCV matrix (!!opencv-matrix with rows, cols, dt and data)")
+    if not node.isMap():
+        raise malformed
+    rows, cols, dt, data = (node.getNode(field) for field in ("rows", "cols", "dt", "data"))
+    if not (rows.isInt() and cols.isInt() and dt.isString() and data.isSeq()):
+        raise malformed
+    if dt.string() not in _OPENCV_ONE_CHANNEL_TYPES:
+        raise _Problem(f"{key} has element type {dt.string()!r}; it must be one channel (d, f, i, ...)")
+    n_rows, n_cols = int(rows.real()), int(cols.real())
+    values = [data.at(index) for index in range(data.size())]
+    if not all(value.isReal() or value.isInt() for value in values):
+        raise _Problem(f"{key} has data that are not numbers")
+    if n_rows < 0 or n_cols < 0 or n_rows * n_cols != len(values):
+        raise _Problem(f"{key} has {len(values)} data values for {n_rows} rows and {n_cols} columns")
+    return np.array([value.real() for value in values], dtype=np.float64).reshape(n_rows, n_cols)
 
 
 def _opencv_message(error) -> str:
