@@ -13,18 +13,27 @@ Conventions (verified by tests/test_synth_render.py):
 - Images are uint8 (H, W, C) in the caller's channel order (OpenCV files are BGR); depth is camera-space z in
   metres, +inf where no surface is seen.
 
-How an image is made (numbered as in `_render_surface`):
+How an image is made:
 1. `cv2.triangleRasterize` works in an OpenGL-like camera frame (y up, looking down -z) with a symmetric
    frustum of vertical field of view fovY, and samples pixel centres at half-integer screen positions. Any
-   pinhole K folds into its `world2cam` matrix: with f = fy, fovY = 2 atan(H / 2 / f) and
+   pinhole K folds into its `world2cam` matrix (`world2cam_matrix`): with f = fy, fovY = 2 atan(H / 2 / f),
    A = [[fx/f, s/f, (cx - W/2 + 0.5)/f], [0, 1, (cy - H/2 + 0.5)/f], [0, 0, 1]],
-   world2cam = diag(1, -1, -1) A [R | t]; screen x = u + 0.5, so coverage and interpolation happen at the
-   OpenCV pixel centres. Per-vertex colours are interpolated perspective-correctly, so colours
+   world2cam = diag(1, -1, -1) A [R | t]; then screen x = u + 0.5, so coverage and interpolation happen at
+   the OpenCV pixel centres. Per-vertex colours are interpolated perspective-correctly, so colours
    (u, v, shading) on a seam-split (unindexed) vertex list give an exact per-pixel atlas coordinate.
+   Measured traps of OpenCV 5.1: a default `TriangleRasterizeSettings()` draws white (set the shading to
+   RASTERIZE_SHADING_SHADED); the depth buffer comes back rewritten everywhere (through a float32
+   [zNear, zFar] normalisation, so an empty pixel's zFar returns as e.g. 9.99994), hence coverage is read
+   from a NaN-prefilled colour buffer, and zNear/zFar are set tightly around the mesh (depth exact to ~1e-6
+   relative instead of ~5e-5 with [0.01, 100]); colours outside [0, 1] work but are off the documented
+   contract, so UVs go in normalised.
 2. Lens distortion is not a pinhole: the mesh is rendered by the ideal pinhole camera on a canvas large
-   enough to hold the undistorted position of every image pixel, and each image pixel then reads the
-   canvas at its undistorted position (`cv2.remap`). The per-camera map is computed once with
-   `cv2.undistortPoints` iterated to convergence and cached.
+   enough to hold the undistorted position of every image pixel (`_distortion_canvas`, cached per camera),
+   and each image pixel then reads the canvas at its undistorted position (`cv2.remap`; OpenCV quantises
+   remap positions to 1/32 px). Colour images are textured on the canvas and resampled bilinearly with
+   their coverage (anti-aliased silhouettes); per-pixel surface buffers (UV, depth) are resampled bilinearly
+   only within one smooth piece of surface and take the nearest canvas pixel across silhouettes,
+   occlusion edges and UV seams (`_remap_guarded`).
 3. The atlas is sampled with trilinear mip-mapping (level from the screen-space derivatives of the UV
    buffer): a camera pixel covers several atlas texels, and point sampling would alias the markers.
 Near-plane clipping does not exist in the rasteriser: faces with a vertex closer than `MIN_DEPTH_M` to the
@@ -42,6 +51,9 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from soma_cli.capture.camera_model import distortion_to_8, project, undistort_points
+from soma_cli.geometry.mesh_ops import vertex_normals
+
 MIN_DEPTH_M = 0.01
 """Faces with a vertex nearer than this to the camera plane (or behind it) are not drawn."""
 
@@ -55,11 +67,12 @@ _REMAP_ROW = 4096  # cv2.remap refuses maps with a side >= SHRT_MAX: long gather
 
 
 def camera_arrays(camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, int]:
-    """The six numbers of an OpenCV camera: K (3,3), dist (k,), R (3,3), t (3,), width, height.
+    """The six parts of an OpenCV camera: K (3,3), dist (8,), R (3,3), t (3,), width, height.
 
-    `camera` is an object with attributes K, dist, R, t, width, height (R may be a Rodrigues vector (3,)),
-    a mapping with those keys, or the tuple (K, dist, R, t, width, height). `dist` may be empty (no
-    distortion) or hold 4, 5 or 8 coefficients.
+    `camera` is a `soma_cli.capture.camera_model.Camera` (or any object with attributes K, dist, R, t,
+    width, height; R may be a Rodrigues vector (3,)), a mapping with those keys, or the tuple
+    (K, dist, R, t, width, height). `dist` may be empty or None (no distortion) or hold 4, 5 or 8
+    coefficients; it comes back zero-padded to 8 (the same model).
     """
     import cv2
 
@@ -69,14 +82,10 @@ def camera_arrays(camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
         get = camera.get if isinstance(camera, Mapping) else lambda key, default=None: getattr(camera, key, default)
         K, dist, R, t = get("K"), get("dist"), get("R"), get("t")
         width, height = get("width"), get("height")
-        if width is None or height is None:
-            size = get("image_size", get("size"))
-            if size is not None:
-                width, height = size
     if K is None or R is None or t is None or width is None or height is None:
         raise ValueError("camera_arrays: a camera needs K, R, t, width and height")
     K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-    dist = np.zeros(0) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
+    dist = np.zeros(8) if dist is None or np.size(dist) == 0 else distortion_to_8(np.asarray(dist).ravel())
     R = np.asarray(R, dtype=np.float64)
     if R.shape in ((3,), (3, 1), (1, 3)):
         R = cv2.Rodrigues(R.reshape(3, 1))[0]
@@ -107,20 +116,17 @@ def world2cam_matrix(K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, he
 
 
 def project_points(points: np.ndarray, camera) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels of world points through the camera, distortion included.
+    """Pixels of world points through one camera, distortion included (`camera_model.project`).
 
-    points: (P, 3) world -> (pixels (P, 2) float64, depth (P,) camera-space z). Points behind the camera keep
-    their (meaningless) pixel; test depth > 0.
+    points: (P, 3) world -> (pixels (P, 2) float64, NaN behind the camera; depth (P,) camera-space z).
     """
-    import cv2
-
     K, dist, R, t, _, _ = camera_arrays(camera)
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    depth = points @ R[2] + t[2]
-    if len(points) == 0:
-        return np.zeros((0, 2)), depth
-    pixels, _ = cv2.projectPoints(points, cv2.Rodrigues(R)[0], t, K, dist)
-    return pixels.reshape(-1, 2), depth
+    pixels = project(points, K[None], dist[None], R[None], t[None])[0]
+    return pixels, points @ R[2] + t[2]
+
+
+_MAP_GRID_STEP = 8  # undistortion is solved on this pixel grid and spline-interpolated (error < 1e-3 px)
 
 
 @functools.lru_cache(maxsize=8)
@@ -130,21 +136,28 @@ def _distortion_canvas(K_bytes: bytes, dist_bytes: bytes, width: int, height: in
     -> (K_canvas (3,3), canvas width, canvas height, map_x (H,W) float32, map_y (H,W) float32): image pixel
     (row, col) reads the ideal-pinhole canvas at (map_y, map_x). The canvas keeps fx, fy and skew and shifts
     the principal point so that it holds the undistorted position of every image pixel (2 px margin).
+    The undistorted positions come from `camera_model.undistort_points` (Newton, to 1e-10 px) on a grid of
+    every 8th pixel, interpolated by a bicubic spline: the map is a smooth polynomial's inverse, so the
+    interpolation adds < 1e-3 px for lenses in the studio's range at a tenth of the cost.
     """
-    import cv2
+    from scipy.interpolate import RectBivariateSpline
 
     K = np.frombuffer(K_bytes, dtype=np.float64).reshape(3, 3)
     dist = np.frombuffer(dist_bytes, dtype=np.float64)
-    rows, cols = np.mgrid[0:height, 0:width].astype(np.float64)
-    pixels = np.stack([cols.ravel(), rows.ravel()], axis=1).reshape(-1, 1, 2)
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9)
-    ideal = cv2.undistortPoints(pixels, K, dist, P=K, criteria=criteria).reshape(height, width, 2)
+    grid_rows = np.unique(np.r_[np.arange(-_MAP_GRID_STEP, height + _MAP_GRID_STEP, _MAP_GRID_STEP), height - 1])
+    grid_columns = np.unique(np.r_[np.arange(-_MAP_GRID_STEP, width + _MAP_GRID_STEP, _MAP_GRID_STEP), width - 1])
+    rows, columns = np.meshgrid(grid_rows.astype(np.float64), grid_columns.astype(np.float64), indexing="ij")
+    grid = np.stack([columns.ravel(), rows.ravel()], axis=1)[None]
+    ideal = undistort_points(grid, K[None], dist[None], output="pixels")[0].reshape(len(grid_rows), len(grid_columns), 2)
     if not np.isfinite(ideal).all():
-        raise ValueError("distortion coefficients cannot be inverted over the image; check the camera's dist")
-    x0 = math.floor(float(ideal[..., 0].min())) - 2
-    y0 = math.floor(float(ideal[..., 1].min())) - 2
-    canvas_width = math.ceil(float(ideal[..., 0].max())) - x0 + 3
-    canvas_height = math.ceil(float(ideal[..., 1].max())) - y0 + 3
+        raise ValueError(f"distortion {dist.tolist()} cannot be inverted over the {width}x{height} image")
+    all_rows, all_columns = np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64)
+    ideal_x = RectBivariateSpline(grid_rows, grid_columns, ideal[..., 0])(all_rows, all_columns)
+    ideal_y = RectBivariateSpline(grid_rows, grid_columns, ideal[..., 1])(all_rows, all_columns)
+    x0 = math.floor(float(ideal_x.min())) - 2
+    y0 = math.floor(float(ideal_y.min())) - 2
+    canvas_width = math.ceil(float(ideal_x.max())) - x0 + 3
+    canvas_height = math.ceil(float(ideal_y.max())) - y0 + 3
     if canvas_width > 3 * width or canvas_height > 3 * height:
         raise ValueError(
             f"distortion {dist.tolist()} sends the image corners {canvas_width}x{canvas_height} px wide; "
@@ -153,8 +166,8 @@ def _distortion_canvas(K_bytes: bytes, dist_bytes: bytes, width: int, height: in
     K_canvas = K.copy()
     K_canvas[0, 2] -= x0
     K_canvas[1, 2] -= y0
-    map_x = (ideal[..., 0] - x0).astype(np.float32)
-    map_y = (ideal[..., 1] - y0).astype(np.float32)
+    map_x = (ideal_x - x0).astype(np.float32)
+    map_y = (ideal_y - y0).astype(np.float32)
     for array in (K_canvas, map_x, map_y):
         array.setflags(write=False)
     return K_canvas, canvas_width, canvas_height, map_x, map_y
@@ -167,20 +180,7 @@ def _canvas(K: np.ndarray, dist: np.ndarray, width: int, height: int):
     return _distortion_canvas(np.ascontiguousarray(K).tobytes(), np.ascontiguousarray(dist).tobytes(), width, height)
 
 
-# ----------------------------------------------------------------------------------------------- buffers
-
-
-def _remap_to_image(canvas: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
-    """Resample canvas buffers (Hc, Wc[, C]) float32, NaN where empty, at the image's undistorted positions.
-
-    Bilinear where all four neighbours hold surface; nearest where some do not, so silhouettes stay sharp
-    and no value is blended with the empty background.
-    """
-    import cv2
-
-    linear = cv2.remap(canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
-    nearest = cv2.remap(canvas, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
-    return np.where(np.isfinite(linear), linear, nearest)
+# ----------------------------------------------------------------------------------------------- raster
 
 
 def _rasterize(
@@ -198,8 +198,8 @@ def _rasterize(
 
     points_world (V,3), triangles (F,3) int, attributes (V,3) (values in [0, 1] keep OpenCV's contract) ->
     (attributes (H,W,3) float32, NaN where empty; inverse depth 1/z (H,W) float32, NaN where empty).
-    Inverse depth is returned because it is affine in screen space, so the distortion remap interpolates it
-    exactly on planes.
+    Inverse depth is returned because it is affine in screen space, so resampling interpolates it exactly on
+    planes.
     """
     import cv2
 
@@ -208,8 +208,7 @@ def _rasterize(
     attribute_image = np.full((height, width, 3), np.nan, dtype=np.float32)
     inverse_depth = np.full((height, width), np.nan, dtype=np.float32)
     depth = points_world @ R[2] + t[2]
-    near_enough = (depth[triangles] >= MIN_DEPTH_M).all(axis=1)
-    triangles = triangles[near_enough]
+    triangles = triangles[(depth[triangles] >= MIN_DEPTH_M).all(axis=1)]
     if len(triangles) == 0:
         return attribute_image, inverse_depth
     used = depth[triangles]
@@ -239,37 +238,104 @@ def _rasterize(
     return attribute_image, inverse_depth
 
 
-def _render_attributes(points_world, triangles, attributes, camera, cull_back_faces):
-    """Raster of per-vertex attributes in the distorted image.
-
-    -> (attributes (H,W,3) float32 NaN where empty, depth (H,W) float32 +inf where empty, mask (H,W) bool).
-    """
+def _canvas_raster(points_world, triangles, attributes, camera, cull_back_faces):
+    """Raster on the camera's ideal-pinhole canvas: -> (attributes (Hc,Wc,3), inverse depth (Hc,Wc), both NaN
+    where empty; maps (map_x, map_y) from image to canvas or None when the lens has no distortion; (W, H))."""
     K, dist, R, t, width, height = camera_arrays(camera)
     K_canvas, canvas_width, canvas_height, map_x, map_y = _canvas(K, dist, width, height)
     attribute_image, inverse_depth = _rasterize(
         points_world, triangles, attributes, K_canvas, R, t, canvas_width, canvas_height, cull_back_faces
     )
-    if map_x is not None:
-        stacked = _remap_to_image(np.dstack([attribute_image, inverse_depth]), map_x, map_y)
-        attribute_image, inverse_depth = stacked[..., :3], stacked[..., 3]
-    mask = np.isfinite(inverse_depth) & np.isfinite(attribute_image).all(axis=2)
-    depth = np.full(mask.shape, np.inf, dtype=np.float32)
-    depth[mask] = 1.0 / inverse_depth[mask]
-    attribute_image[~mask] = np.nan
-    return np.ascontiguousarray(attribute_image), depth, mask
+    maps = None if map_x is None else (map_x, map_y)
+    return attribute_image, inverse_depth, maps, (width, height)
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals: vertices (N,3), faces (F,3) counter-clockwise outward -> (N,3)."""
-    vertices = np.asarray(vertices, dtype=np.float64)
-    faces = np.asarray(faces)
-    corners = vertices[faces]
-    face_normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])  # length = 2 area
-    normals = np.zeros_like(vertices)
-    for corner in range(3):
-        np.add.at(normals, faces[:, corner], face_normals)
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return normals / np.where(length > 0, length, 1.0)
+def _remap(canvas: np.ndarray, maps, interpolation: int, border=0.0) -> np.ndarray:
+    import cv2
+
+    return cv2.remap(canvas, maps[0], maps[1], interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+
+
+def _one_sided_step(values: np.ndarray) -> np.ndarray:
+    """How much a field changes over one pixel on the smooth side: (H,W[,C]) -> (H,W) float32.
+
+    Per axis, of the forward and backward differences the smaller in magnitude counts, so a jump (a
+    silhouette, an occlusion edge, a UV seam) on one side of a pixel does not count; the largest over axes
+    and channels is returned, 0 where a pixel has no surface neighbour."""
+    values = values.reshape(values.shape[0], values.shape[1], -1)
+    step = np.zeros(values.shape[:2], dtype=np.float32)
+    for axis in (0, 1):
+        difference = np.abs(np.diff(values, axis=axis))
+        pad = [(0, 0), (0, 0), (0, 0)]
+        pad[axis] = (0, 1)
+        forward = np.pad(difference, pad, constant_values=np.nan)
+        pad[axis] = (1, 0)
+        backward = np.pad(difference, pad, constant_values=np.nan)
+        step = np.fmax(step, np.fmax.reduce(np.fmin(forward, backward), axis=2))
+    return np.where(np.isfinite(step), step, np.float32(0.0))
+
+
+def _remap_guarded(canvas: np.ndarray, maps) -> np.ndarray:
+    """Per-pixel surface values (H_c,W_c[,C]) float32, NaN where empty, read at the image's undistorted positions.
+
+    Bilinear where the four canvas neighbours belong to one smooth piece of surface; the nearest canvas
+    pixel where they do not: on silhouettes (a neighbour is empty), across occlusion edges (depth jumps)
+    and UV seams (atlas coordinates jump), where averaging would invent a value no surface has. "One
+    piece" = bilinear and nearest differ by at most 1.5 one-sided steps of the field (`_one_sided_step`).
+    """
+    import cv2
+
+    linear = _remap(canvas, maps, cv2.INTER_LINEAR, float("nan"))
+    nearest = _remap(canvas, maps, cv2.INTER_NEAREST, float("nan"))
+    step = np.zeros(canvas.shape[:2], dtype=np.float32)
+    box = _bounding_box(np.isfinite(canvas.reshape(canvas.shape[0], canvas.shape[1], -1)[..., 0]))
+    if box is not None:
+        step[box] = _one_sided_step(canvas[box])
+    step = _remap(step, maps, cv2.INTER_NEAREST, 0.0)
+    difference = np.abs(linear - nearest)
+    if difference.ndim == 3:
+        difference = difference.max(axis=2)
+    jump = ~(difference <= 1.5 * step + 1e-7 * np.abs(nearest).reshape(difference.shape + (-1,)).max(axis=2))
+    linear[jump] = nearest[jump]
+    return linear
+
+
+def _composite(colour_canvas: np.ndarray, covered: np.ndarray, maps, background, size) -> np.ndarray:
+    """Image (H,W,C) uint8 from a canvas colour image (Hc,Wc,C) float32 0-255 (0 where empty) and its
+    coverage (Hc,Wc) bool.
+
+    Through a lens, colour and coverage are resampled bilinearly (premultiplied), so a silhouette pixel
+    blends surface and background by how much of it the surface covers in the canvas."""
+    import cv2
+
+    width, height = size
+    channels = colour_canvas.shape[2]
+    image = _background_image(background, height, width, channels)
+    if maps is None:
+        image[covered] = np.clip(np.rint(colour_canvas[covered]), 0, 255)
+        return image
+    alpha = _remap(covered.astype(np.float32), maps, cv2.INTER_LINEAR)
+    box = _bounding_box(alpha > 0)
+    if box is None:
+        return image
+    colour = _remap(colour_canvas, maps, cv2.INTER_LINEAR).reshape(height, width, channels)[box]
+    blended = colour + (1.0 - alpha[box])[..., None] * image[box]
+    image[box] = np.clip(np.rint(blended), 0, 255)
+    return image
+
+
+def _background_image(background, height: int, width: int, channels: int) -> np.ndarray:
+    """A (H,W,C) uint8 canvas from a colour (C,) or an image (H,W[,C]), values 0-255."""
+    background = np.clip(np.rint(np.asarray(background, dtype=np.float64)), 0, 255).astype(np.uint8)
+    if background.ndim >= 2:
+        image = background.reshape(background.shape[0], background.shape[1], -1)
+        if image.shape != (height, width, channels):
+            raise ValueError(f"background image is {background.shape}, the render needs {(height, width, channels)}")
+        return image.copy()
+    return np.broadcast_to(np.resize(background, channels), (height, width, channels)).copy()
+
+
+# ----------------------------------------------------------------------------------------------- shading
 
 
 def lambert_shading(vertices, normals, camera, light_dir=None, ambient: float = DEFAULT_AMBIENT) -> np.ndarray:
@@ -293,27 +359,60 @@ def lambert_shading(vertices, normals, camera, light_dir=None, ambient: float = 
 # ----------------------------------------------------------------------------------------------- texturing
 
 
-def _surface_buffers(vertices, faces, corner_uv, shading, camera, cull_back_faces):
-    """Seam-split raster: (uv01 (H,W,2) normalised atlas coordinates, shading (H,W), depth (H,W), mask)."""
+def _seam_split_raster(vertices, faces, corner_uv, shading, camera, cull_back_faces):
+    """Canvas raster of (u, v, shading) with every face owning its three corners, so that UV seams separate
+    cleanly: -> as `_canvas_raster`, attributes channels (u, v, shading) with u, v normalised."""
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     corner_uv = np.asarray(corner_uv, dtype=np.float64).reshape(len(faces), 3, 2)
-    # per-face-corner UVs: every face gets its own three vertices, so seams separate cleanly
     split_points = vertices[faces].reshape(-1, 3)
     attributes = np.empty((len(split_points), 3), dtype=np.float32)
     attributes[:, :2] = corner_uv.reshape(-1, 2)
     attributes[:, 2] = 1.0 if shading is None else np.asarray(shading, dtype=np.float64)[faces].reshape(-1)
     triangles = np.arange(len(split_points), dtype=np.int32).reshape(-1, 3)
-    attribute_image, depth, mask = _render_attributes(split_points, triangles, attributes, camera, cull_back_faces)
-    return attribute_image[..., :2], attribute_image[..., 2], depth, mask
+    return _canvas_raster(split_points, triangles, attributes, camera, cull_back_faces)
 
 
 def _atlas_pixels(uv01: np.ndarray, atlas_width: int, atlas_height: int) -> np.ndarray:
-    """(..., 2) normalised atlas coordinates (v up) -> (..., 2) atlas pixel (column, row)."""
-    pixels = np.empty_like(uv01)
+    """(..., 2) normalised atlas coordinates (v up) -> (..., 2) float32 atlas pixel (column, row)."""
+    pixels = np.empty(uv01.shape, dtype=np.float32)
     pixels[..., 0] = uv01[..., 0] * atlas_width - 0.5
     pixels[..., 1] = (1.0 - uv01[..., 1]) * atlas_height - 0.5
     return pixels
+
+
+def _axis_footprint_sq(u: np.ndarray, v: np.ndarray, axis: int) -> np.ndarray:
+    """Squared atlas-pixel length of one image pixel step along an image axis: (H,W), (H,W) -> (H,W) float32.
+
+    Of the forward and backward differences the shorter one counts, so a jump across an atlas seam or a
+    silhouette is not taken for texture minification; NaN where neither exists."""
+    du = np.diff(u, axis=axis)
+    dv = np.diff(v, axis=axis)
+    step_sq = du * du + dv * dv
+    pad = [(0, 0), (0, 0)]
+    pad[axis] = (0, 1)
+    forward = np.pad(step_sq, pad, constant_values=np.nan)
+    pad[axis] = (1, 0)
+    backward = np.pad(step_sq, pad, constant_values=np.nan)
+    return np.fmin(forward, backward)
+
+
+def _bounding_box(mask: np.ndarray):
+    """Slices of the smallest box holding all True pixels of mask (H,W), grown by 1 px (for derivatives);
+    None when mask is empty. Texture work is confined to it: the subject covers a fraction of the frame."""
+    rows, columns = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if len(rows) == 0:
+        return None
+    return np.s_[max(rows[0] - 1, 0) : rows[-1] + 2, max(columns[0] - 1, 0) : columns[-1] + 2]
+
+
+def _footprint(uv_px: np.ndarray) -> np.ndarray:
+    """Atlas pixels per image pixel, the longer of the two screen-axis derivative vectors: (H,W,2) -> (H,W)
+    float32, at least 1 (also where a pixel has no surface neighbour)."""
+    u = np.ascontiguousarray(uv_px[..., 0], dtype=np.float32)
+    v = np.ascontiguousarray(uv_px[..., 1], dtype=np.float32)
+    footprint_sq = np.fmax(_axis_footprint_sq(u, v, 1), _axis_footprint_sq(u, v, 0))
+    return np.sqrt(np.where(footprint_sq > 1.0, footprint_sq, 1.0))
 
 
 def render_uv_buffer(
@@ -330,10 +429,20 @@ def render_uv_buffer(
     vertices (N,3) world metres, faces (F,3) int, corner_uv (F,3,2) normalised per-face-corner UVs (v up),
     atlas_size (width, height) -> (uv (H,W,2) float32 atlas pixel (column, row), NaN where no surface;
     depth (H,W) float32 camera-space z in metres, +inf where no surface; mask (H,W) bool).
-    The buffers are in the camera's distorted image, so they line up with `project_points`.
+    The buffers are in the camera's distorted image, so they line up with `project_points`. Through a lens the
+    canvas is resampled bilinearly, except across silhouettes, occlusion edges and UV seams, where the
+    nearest canvas pixel is used (`_remap_guarded`).
     """
-    uv01, _, depth, mask = _surface_buffers(vertices, faces, corner_uv, None, camera, cull_back_faces)
-    return _atlas_pixels(uv01, int(atlas_size[0]), int(atlas_size[1])), depth, mask
+    attribute_image, inverse_depth, maps, _ = _seam_split_raster(vertices, faces, corner_uv, None, camera, cull_back_faces)
+    uv_px = _atlas_pixels(attribute_image[..., :2], int(atlas_size[0]), int(atlas_size[1]))
+    if maps is not None:
+        uv_px = _remap_guarded(uv_px, maps)
+        inverse_depth = _remap_guarded(inverse_depth, maps)
+    mask = np.isfinite(inverse_depth)
+    with np.errstate(divide="ignore"):
+        depth = np.where(mask, 1.0 / inverse_depth, np.float32(np.inf)).astype(np.float32)
+    uv_px[~mask] = np.nan
+    return uv_px, depth, mask
 
 
 def atlas_pyramid(atlas_image: np.ndarray, min_size: int = 8) -> tuple[np.ndarray, ...]:
@@ -346,28 +455,6 @@ def atlas_pyramid(atlas_image: np.ndarray, min_size: int = 8) -> tuple[np.ndarra
     while min(levels[-1].shape[:2]) >= 2 * min_size:
         levels.append(cv2.pyrDown(levels[-1]))
     return tuple(levels)
-
-
-def _smaller_difference(values: np.ndarray, axis: int) -> np.ndarray:
-    """Per-pixel derivative along an image axis: of the forward and backward differences, the smaller one, so a
-    jump across an atlas seam or a silhouette does not count as texture minification. (H,W,C) -> (H,W,C)."""
-    forward = np.diff(values, axis=axis, append=np.nan)
-    backward = np.diff(values, axis=axis, prepend=np.nan)
-    forward = np.where(np.isfinite(forward), forward, np.inf)
-    backward = np.where(np.isfinite(backward), backward, np.inf)
-    smaller = np.where(np.abs(forward).max(axis=-1, keepdims=True) <= np.abs(backward).max(axis=-1, keepdims=True), forward, backward)
-    return np.where(np.isfinite(smaller), smaller, 0.0)
-
-
-def _mip_level(uv_px: np.ndarray) -> np.ndarray:
-    """Texture level of detail log2(texels per pixel), >= 0: uv_px (H,W,2) atlas pixels -> (H,W) float32.
-
-    The footprint is the longer of the two screen-axis derivative vectors (the usual isotropic mip choice: it
-    blurs along the shorter axis on oblique surfaces rather than aliasing along the longer one)."""
-    along_x = _smaller_difference(uv_px, axis=1)
-    along_y = _smaller_difference(uv_px, axis=0)
-    footprint = np.sqrt(np.maximum((along_x**2).sum(axis=-1), (along_y**2).sum(axis=-1)))
-    return np.log2(np.maximum(footprint, 1.0)).astype(np.float32)
 
 
 def _sample(image: np.ndarray, columns: np.ndarray, rows: np.ndarray) -> np.ndarray:
@@ -388,34 +475,27 @@ def _sample(image: np.ndarray, columns: np.ndarray, rows: np.ndarray) -> np.ndar
 
 def sample_atlas(pyramid: Sequence[np.ndarray], uv_px: np.ndarray, level: np.ndarray) -> np.ndarray:
     """Trilinear texture lookup: pyramid from `atlas_pyramid`, uv_px (n,2) level-0 pixels (column, row),
-    level (n,) level of detail -> (n, C) float32 colours (0-255 for uint8 atlases).
+    level (n,) level of detail log2(atlas pixels per image pixel) -> (n, C) float32 colours (0-255 for uint8).
 
-    A level-0 position x is at (x + 0.5) / 2^k - 0.5 in level k (pyrDown halves about pixel edges)."""
-    level = np.clip(np.asarray(level, dtype=np.float64), 0.0, len(pyramid) - 1.0)
-    lower = np.floor(level).astype(np.int64)
+    `cv2.pyrDown` keeps the even pixels of the blurred image, so level-0 position x is x / 2^k in level k.
+    """
+    level = np.clip(np.asarray(level, dtype=np.float32), 0.0, len(pyramid) - 1.0)
+    lower = np.floor(level).astype(np.int16)
     fraction = level - lower
     channels = 1 if pyramid[0].ndim == 2 else pyramid[0].shape[2]
     colours = np.zeros((len(uv_px), channels), dtype=np.float32)
-    for k, image in enumerate(pyramid):
-        weight = np.where(lower == k, 1.0 - fraction, 0.0) + np.where(lower + 1 == k, fraction, 0.0)
-        chosen = np.flatnonzero(weight > 0)
+    if len(uv_px) == 0:
+        return colours
+    for k in range(int(lower.min()), min(int(lower.max()) + 1, len(pyramid) - 1) + 1):
+        from_below = np.flatnonzero(lower == k)  # this level is their finer one: weight 1 - fraction
+        from_above = np.flatnonzero(lower == k - 1) if k > 0 else from_below[:0]  # their coarser one
+        chosen = np.concatenate([from_below, from_above])
         if len(chosen) == 0:
             continue
-        scale = 0.5**k
-        columns = (uv_px[chosen, 0] + 0.5) * scale - 0.5
-        rows = (uv_px[chosen, 1] + 0.5) * scale - 0.5
-        colours[chosen] += weight[chosen, None].astype(np.float32) * _sample(image, columns, rows)
+        weight = np.concatenate([1.0 - fraction[from_below], fraction[from_above]])[:, None]
+        scale = np.float32(0.5**k)
+        colours[chosen] += weight * _sample(pyramid[k], uv_px[chosen, 0] * scale, uv_px[chosen, 1] * scale)
     return colours
-
-
-def _background_image(background, height: int, width: int, channels: int) -> np.ndarray:
-    """A (H,W,C) float32 canvas from a colour (C,) or an image (H,W,C)."""
-    background = np.asarray(background, dtype=np.float32)
-    if background.ndim == 3 or (background.ndim == 2 and channels == 1 and background.shape == (height, width)):
-        if background.shape[:2] != (height, width):
-            raise ValueError(f"background image is {background.shape[1]}x{background.shape[0]}, camera is {width}x{height}")
-        return background.reshape(height, width, -1).copy()
-    return np.broadcast_to(np.resize(background, channels), (height, width, channels)).copy()
 
 
 def render_textured(
@@ -435,10 +515,12 @@ def render_textured(
 
     vertices (N,3) world metres, faces (F,3) int (counter-clockwise seen from outside), corner_uv (F,3,2)
     normalised per-face-corner UVs (v up), atlas: texture image (Ha,Wa[,C]) uint8 or its `atlas_pyramid`
-    -> (H,W,C) uint8 in the atlas's channel order.
-    Shading: per-vertex `lambert_shading` (normals: (N,3), default area-weighted `vertex_normals`, so the
+    -> (H,W[,C]) uint8 in the atlas's channel order.
+    Shading: per-vertex `lambert_shading` (normals: (N,3), default `geometry.mesh_ops.vertex_normals`, so the
     shading is smooth across UV seams), interpolated over faces and multiplied into the texture.
-    background: a colour (C,) 0-255 or an image (H,W,C). Silhouettes are not anti-aliased (use `degrade`).
+    The texture is sampled on the pinhole canvas (exact per-face UVs, no blending across seams) with
+    trilinear mip-mapping, then the lens remap resamples the colour image.
+    background: a colour (C,) 0-255 or an image (H,W[,C]).
     """
     pyramid = tuple(atlas) if isinstance(atlas, (tuple, list)) else atlas_pyramid(np.asarray(atlas))
     atlas_height, atlas_width = pyramid[0].shape[:2]
@@ -446,14 +528,17 @@ def render_textured(
     if normals is None:
         normals = vertex_normals(vertices, faces)
     shading = lambert_shading(vertices, normals, camera, light_dir, ambient)
-    uv01, shade, _, mask = _surface_buffers(vertices, faces, corner_uv, shading, camera, cull_back_faces)
-    uv_px = _atlas_pixels(uv01, atlas_width, atlas_height)
-    level = _mip_level(uv_px)
-    height, width = mask.shape
-    image = _background_image(background, height, width, channels)
-    colours = sample_atlas(pyramid, uv_px[mask], level[mask])
-    image[mask] = colours * shade[mask, None]
-    image = np.clip(np.rint(image), 0, 255).astype(np.uint8)
+    attribute_image, _, maps, size = _seam_split_raster(vertices, faces, corner_uv, shading, camera, cull_back_faces)
+    covered = np.isfinite(attribute_image[..., 0])
+    colour_canvas = np.zeros(covered.shape + (channels,), dtype=np.float32)
+    box = _bounding_box(covered)
+    if box is not None:
+        uv_px = _atlas_pixels(attribute_image[box][..., :2], atlas_width, atlas_height)
+        level = np.log2(_footprint(uv_px))
+        inside = covered[box]
+        colours = sample_atlas(pyramid, uv_px[inside], level[inside])
+        colour_canvas[box][inside] = colours * attribute_image[box][..., 2][inside][:, None]
+    image = _composite(colour_canvas, covered, maps, background, size)
     return image[..., 0] if pyramid[0].ndim == 2 else image
 
 
@@ -480,11 +565,10 @@ def render_vertex_colours(
         normals = vertex_normals(vertices, faces)
     shading = lambert_shading(vertices, normals, camera, light_dir, ambient)
     attributes = np.clip(colours01.reshape(-1, 3) * shading[:, None], 0.0, 1.0)
-    colour_image, _, mask = _render_attributes(vertices, faces, attributes, camera, cull_back_faces)
-    height, width = mask.shape
-    image = _background_image(background, height, width, 3)
-    image[mask] = colour_image[mask] * 255.0
-    return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+    colour_canvas, _, maps, size = _canvas_raster(vertices, faces, attributes, camera, cull_back_faces)
+    covered = np.isfinite(colour_canvas[..., 0])
+    colour_canvas = np.where(covered[..., None], colour_canvas * np.float32(255.0), np.float32(0.0))
+    return _composite(colour_canvas, covered, maps, background, size)
 
 
 # ----------------------------------------------------------------------------------------------- after the lens
