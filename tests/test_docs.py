@@ -151,11 +151,14 @@ def test_every_dimension_name_is_documented():
 
 
 def test_root_attributes_are_those_a_store_gets(tmp_path):
-    out = tmp_path / "x.truth.zarr"
-    with create_store(out, "truth", inputs=["a.bvh"]):
-        pass
+    out = tmp_path / "x.tracks.zarr"
+    kind_attrs = {"fps": 25.0, "n_markers": 1, "landmarks": 4}
+    with create_store(out, "tracks", inputs=["a.bvh"], attrs=kind_attrs) as w:
+        w.create_array("points", (2, 4, 3))
+        w.create_array("reproj_error", (2, 4))
+        w.create_array("n_views", (2, 4))
     attrs = json.loads((out / "zarr.json").read_text())["attributes"]
-    assert list(attrs) == list(formats_doc.ROOT_ATTRIBUTES)
+    assert [k for k in attrs if k not in kind_attrs] == list(formats_doc.ROOT_ATTRIBUTES)
 
 
 # -- lint ---------------------------------------------------------------------------------------------

@@ -52,6 +52,8 @@ DIMENSIONS: dict[str, str] = {
     "P": "pose features, P = 9 (J - 1)",
     "K": "individual muscles",
     "K1": "K + 1 (offsets per muscle)",
+    "S": "shots of a subject",
+    "S1": "S + 1 (frame offsets per shot)",
     "Nm": "vertices of the individual muscles, all muscles concatenated",
     "Fm": "triangles of the individual muscles, all muscles concatenated",
 }

@@ -132,9 +132,29 @@ SCHEMAS: dict[str, StoreSchema] = {
     ),
     "truth": StoreSchema(
         "truth",
-        "Ground truth of a synthetic subject (never read by the pipeline, only by evaluation).",
-        {},
-        {},
+        "Ground truth of a synthetic subject, all shots concatenated along time (shot s is frames "
+        "shot_offsets[s]:shot_offsets[s+1]). Written by soma synth; read only by evaluation and tests.",
+        {
+            "shot_offsets": _a("int64", ["S1"], "frame range of each shot in the concatenated arrays"),
+            "landmarks": _a("float32", ["T", "L", 3], "true world landmark positions (m)"),
+            "residuals": _a("float32", ["T", "L", 3], "true canonical residuals of the landmarks (m), true pose"),
+            "visible": _a("bool", ["T", "C", "L"], "landmark seen by the camera (in front, in the image, not occluded)"),
+            "corners2d": _a("float32", ["T", "C", "L", 2], "true pixel positions (distorted); NaN where not visible", False),
+            "marker_side_px": _a("float32", ["T", "C", "M"], "projected black side length of each marker (px); NaN where not visible", False),
+            "marker_angle_deg": _a("float32", ["T", "C", "M"], "angle between the marker normal and the view ray (deg)", False),
+            "pose6d": _a("float32", ["T", "J", 6], "true local joint rotations (6D)"),
+            "root_translation": _a("float32", ["T", 3], "true root position (m)"),
+            "d_musc": _a("float32", ["T", "N", 3], "true canonical muscle-layer displacement (m)"),
+            "d_skin": _a("float32", ["T", "N", 3], "true canonical skin displacement (m)"),
+            "d_muscles": _a("float32", ["T", "Nm", 3], "true canonical individual-muscle displacement (m)", False),
+            "corner_face": _a("int32", ["L"], "skin face of each true corner"),
+            "corner_bary": _a("float32", ["L", 3], "barycentric coordinates of each true corner"),
+            "straddles_seam": _a("bool", ["M"], "the marker's printed square crosses a UV seam"),
+            "marker_muscle": _a("int32", ["M"], "individual muscle under each marker; -1 = none"),
+            "load": _a("float32", ["S"], "per-shot load factor (light vs heavy round)"),
+        },
+        {"shots": "shot names in order", "fps": "frame rate (Hz)", "cameras": "camera names",
+         "muscle_names": "individual muscle names", "joint_names": "joint names"},
     ),
 }
 
