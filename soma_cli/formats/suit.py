@@ -1,0 +1,230 @@
+"""The suit JSON file: which ArUco markers the suit carries, in the fixed order that numbers landmarks.
+
+The true corner positions of a synthetic suit are not stored here (they are ground truth, kept in the
+synthetic subject's truth folder); a suit file is what a real capture also has.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from soma_cli.errors import InputError
+
+FORMAT = "soma-suit"
+VERSION = 1
+
+# Number of ids in each OpenCV predefined ArUco dictionary (cv2.aruco.DICT_*), so that a suit file can
+# be checked without importing OpenCV.
+DICTIONARY_SIZES = {
+    **{f"DICT_{bits}X{bits}_{n}": n for bits in (4, 5, 6, 7) for n in (50, 100, 250, 1000)},
+    "DICT_ARUCO_ORIGINAL": 1024, "DICT_ARUCO_MIP_36h12": 250,
+    "DICT_APRILTAG_16h5": 30, "DICT_APRILTAG_25h9": 35, "DICT_APRILTAG_36h10": 2320, "DICT_APRILTAG_36h11": 587,
+}
+
+FORMAT_DOC = ("suit JSON", """\
+A suit file (suit.json) describes the ArUco marker suit: the dictionary, the marker size, and the
+list of markers in a fixed order. Marker index m is the marker's position in that list (0-based);
+landmark k = 4*m + c, where c is the corner in OpenCV order: 0 top-left, 1 top-right,
+2 bottom-right, 3 bottom-left of the marker image, as the detector reports them.
+
+A suit may carry more markers than the dictionary has ids: an id is then printed several times,
+told apart by its instance number (0 for the first copy, 1 for the second, ...). Detections only
+see the id; triangulation decides which instance a detection belongs to.
+
+Top-level fields (one JSON object):
+  format          the string "soma-suit".
+  version         1.
+  dictionary      an OpenCV predefined dictionary name, e.g. "DICT_4X4_1000".
+  marker_size_m   side of the black square (the square the detector finds), in metres; > 0.
+  quiet_zone_cells  width of the white border printed around the black square, in marker cells
+                  (one cell = marker_size_m / 6 for 4x4 markers); optional, default 1.
+  markers         a non-empty list of objects, one per printed marker:
+                    id        integer dictionary id, 0 <= id < dictionary size.
+                    instance  integer >= 0; each (id, instance) pair appears once.
+  atlas           optional object describing the suit's texture atlas image:
+                    width, height  atlas size in pixels (positive integers).
+                    image          path of the atlas image (PNG), relative to the suit file.
+  mesh            optional path of the mesh (OBJ with UVs) the atlas belongs to, relative to the
+                  suit file.
+
+Unknown fields are ignored on reading. A file with a newer version
+than the reader knows is refused.""")
+
+
+@dataclass(frozen=True)
+class SuitAtlas:
+    width: int
+    height: int
+    image: str          # relative to the suit file's folder
+
+
+@dataclass(frozen=True)
+class Suit:
+    """A marker suit. ids, instances: (M,) int64 in suit order (marker index = position)."""
+
+    dictionary: str
+    marker_size_m: float
+    ids: np.ndarray
+    instances: np.ndarray
+    quiet_zone_cells: int = 1
+    atlas: SuitAtlas | None = None
+    mesh: str | None = None
+    source: Path | None = None   # the file it was read from (for resolving relative paths)
+
+    @property
+    def n_markers(self) -> int:
+        return int(self.ids.shape[0])
+
+    @property
+    def n_landmarks(self) -> int:
+        return 4 * self.n_markers
+
+    def resolve(self, relative: str) -> Path:
+        """A path from the file (atlas image, mesh), relative to the suit file's folder."""
+        base = self.source.parent if self.source is not None else Path(".")
+        return base / relative
+
+
+def save_suit(path: str | Path, suit: Suit) -> Path:
+    """Write `suit` as JSON at `path` (written to a temporary name, then renamed into place)."""
+    path = Path(path)
+    _check_markers(str(path), suit.dictionary, suit.ids, suit.instances)
+    record = {
+        "format": FORMAT,
+        "version": VERSION,
+        "dictionary": suit.dictionary,
+        "marker_size_m": float(suit.marker_size_m),
+        "quiet_zone_cells": int(suit.quiet_zone_cells),
+        "markers": [{"id": int(i), "instance": int(n)} for i, n in zip(suit.ids, suit.instances)],
+    }
+    if suit.atlas is not None:
+        record["atlas"] = {"width": int(suit.atlas.width), "height": int(suit.atlas.height),
+                           "image": str(suit.atlas.image)}
+    if suit.mesh is not None:
+        record["mesh"] = str(suit.mesh)
+    # one marker per line keeps the file short and diffable
+    fields = [f" {json.dumps(key)}: {json.dumps(value)}" for key, value in record.items() if key != "markers"]
+    marker_lines = ",\n".join(f"  {json.dumps(marker)}" for marker in record["markers"])
+    fields.append(f' "markers": [\n{marker_lines}\n ]')
+    text = "{\n" + ",\n".join(fields) + "\n}"
+    temporary = path.with_name(f".{path.name}.partial")
+    temporary.write_text(text + "\n")
+    temporary.replace(path)
+    return path
+
+
+def load_suit(path: str | Path) -> Suit:
+    """Read and validate a suit file. Raises InputError('FILE: ...; what to do') on any problem."""
+    path = Path(path)
+    name = str(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{name}: no such suit file") from None
+    except OSError as err:
+        raise InputError(f"{name}: cannot read the suit file ({err.strerror})") from None
+    try:
+        record = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise InputError(f"{name}:{err.lineno}: not valid JSON ({err.msg})") from None
+    if not isinstance(record, dict):
+        raise InputError(f"{name}: a suit file is a JSON object, got {type(record).__name__}")
+    if record.get("format") != FORMAT:
+        raise InputError(f"{name}: 'format' must be {FORMAT!r}, got {record.get('format')!r}; is this a suit file?")
+    version = record.get("version")
+    if not _is_int(version) or version < 1:
+        raise InputError(f"{name}: 'version' must be a positive integer, got {version!r}")
+    if version > VERSION:
+        raise InputError(f"{name}: suit format version {version} is newer than this soma reads ({VERSION}); "
+                         "upgrade soma")
+    dictionary = record.get("dictionary")
+    if dictionary not in DICTIONARY_SIZES:
+        raise InputError(f"{name}: unknown 'dictionary' {dictionary!r}; use an OpenCV name such as 'DICT_4X4_1000'")
+    size = record.get("marker_size_m")
+    if not _is_number(size) or not math.isfinite(size) or size <= 0:
+        raise InputError(f"{name}: 'marker_size_m' must be a positive number of metres, got {size!r}")
+    quiet = record.get("quiet_zone_cells", 1)
+    if not _is_int(quiet) or quiet < 0:
+        raise InputError(f"{name}: 'quiet_zone_cells' must be an integer >= 0, got {quiet!r}")
+
+    markers = record.get("markers")
+    if not isinstance(markers, list) or not markers:
+        raise InputError(f"{name}: 'markers' must be a non-empty list of {{\"id\", \"instance\"}} objects")
+    ids = np.empty(len(markers), dtype=np.int64)
+    instances = np.empty(len(markers), dtype=np.int64)
+    for index, marker in enumerate(markers):
+        if not isinstance(marker, dict):
+            raise InputError(f"{name}: marker {index}: must be an object with 'id' and 'instance'")
+        for field in ("id", "instance"):
+            if field not in marker:
+                raise InputError(f"{name}: marker {index}: missing field {field!r}")
+            if not _is_int(marker[field]):
+                raise InputError(f"{name}: marker {index}: {field!r} must be an integer, got {marker[field]!r}")
+        ids[index], instances[index] = marker["id"], marker["instance"]
+    _check_markers(name, dictionary, ids, instances)
+
+    atlas = None
+    if "atlas" in record:
+        block = record["atlas"]
+        if not isinstance(block, dict):
+            raise InputError(f"{name}: 'atlas' must be an object with 'width', 'height' and 'image'")
+        for field in ("width", "height"):
+            if not _is_int(block.get(field)) or block[field] <= 0:
+                raise InputError(f"{name}: atlas: {field!r} must be a positive integer, got {block.get(field)!r}")
+        if not isinstance(block.get("image"), str) or not block["image"]:
+            raise InputError(f"{name}: atlas: 'image' must be the atlas image's path, got {block.get('image')!r}")
+        atlas = SuitAtlas(block["width"], block["height"], block["image"])
+    mesh = record.get("mesh")
+    if mesh is not None and (not isinstance(mesh, str) or not mesh):
+        raise InputError(f"{name}: 'mesh' must be a path, got {mesh!r}")
+    return Suit(dictionary, float(size), ids, instances, int(quiet), atlas, mesh, path)
+
+
+def _check_markers(name: str, dictionary: str, ids: np.ndarray, instances: np.ndarray) -> None:
+    if dictionary not in DICTIONARY_SIZES:
+        raise InputError(f"{name}: unknown dictionary {dictionary!r}")
+    n_ids = DICTIONARY_SIZES[dictionary]
+    ids = np.asarray(ids)
+    instances = np.asarray(instances)
+    if ids.shape != instances.shape or ids.ndim != 1 or len(ids) == 0:
+        raise InputError(f"{name}: need as many marker ids as instances, at least one")
+    bad = np.flatnonzero((ids < 0) | (ids >= n_ids))
+    if len(bad):
+        raise InputError(f"{name}: marker {bad[0]}: id {ids[bad[0]]} is outside {dictionary} (0..{n_ids - 1})")
+    bad = np.flatnonzero(instances < 0)
+    if len(bad):
+        raise InputError(f"{name}: marker {bad[0]}: instance {instances[bad[0]]} must be >= 0")
+    first_of = {}
+    for index, key in enumerate(zip(ids.tolist(), instances.tolist())):
+        if key in first_of:
+            raise InputError(f"{name}: marker {index}: (id {key[0]}, instance {key[1]}) repeats marker "
+                             f"{first_of[key]}; each (id, instance) may appear once")
+        first_of[key] = index
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def marker_index(suit: Suit) -> dict[tuple[int, int], int]:
+    """(id, instance) -> marker index."""
+    return {(int(i), int(n)): index for index, (i, n) in enumerate(zip(suit.ids, suit.instances))}
+
+
+def markers_by_id(suit: Suit) -> dict[int, list[int]]:
+    """id -> marker indices carrying that id, in increasing instance order (the candidates a detected
+    id can belong to; more than one where the suit repeats the id)."""
+    order = np.lexsort((suit.instances, suit.ids))
+    result: dict[int, list[int]] = {}
+    for index in order.tolist():
+        result.setdefault(int(suit.ids[index]), []).append(index)
+    return result
