@@ -62,6 +62,46 @@ def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(vertices, dtype=np.float64).reshape(-1, 3), np.asarray(faces, dtype=np.int32).reshape(-1, 3)
 
 
+def read_obj_uv(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Read a triangle OBJ with texture coordinates -> vertices (N,3), faces (F,3), uv (U,2), uv_faces (F,3).
+
+    corner_uv = uv[uv_faces] gives the (F, 3, 2) per-face-corner UVs; seams are where a vertex has several
+    uv indices. Every face must carry `v/vt` indices.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such mesh file")
+    vertices, uv, faces, uv_faces = [], [], [], []
+    with open(path, "rb") as fh:
+        for number, raw in enumerate(fh, start=1):
+            try:
+                if raw.startswith(b"v "):
+                    p = raw.split()
+                    vertices.append([float(p[1]), float(p[2]), float(p[3])])
+                elif raw.startswith(b"vt "):
+                    p = raw.split()
+                    uv.append([float(p[1]), float(p[2])])
+                elif raw.startswith(b"f "):
+                    toks = [t.split(b"/") for t in raw.split()[1:]]
+                    if len(toks) != 3:
+                        raise InputError(f"{path}:{number}: only triangles are supported here")
+                    if any(len(t) < 2 or not t[1] for t in toks):
+                        raise InputError(f"{path}:{number}: face without texture coordinates (v/vt)")
+                    faces.append([int(t[0]) - 1 for t in toks])
+                    uv_faces.append([int(t[1]) - 1 for t in toks])
+            except (ValueError, IndexError):
+                raise InputError(f"{path}:{number}: malformed line") from None
+    V = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    UV = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    F = np.asarray(faces, dtype=np.int32).reshape(-1, 3)
+    FT = np.asarray(uv_faces, dtype=np.int32).reshape(-1, 3)
+    if len(F) == 0:
+        raise InputError(f"{path}: mesh has no faces")
+    if F.min() < 0 or F.max() >= len(V) or FT.min() < 0 or FT.max() >= len(UV):
+        raise InputError(f"{path}: face index out of range")
+    return V, F, UV, FT
+
+
 def _read_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
     import trimesh
 
