@@ -23,4 +23,11 @@ if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; 
     "$VENV/bin/python" -c 'import soma_cli, torch, cv2, zarr' || { echo "soma setup: installation failed" >&2; exit 1; }
     echo "$WANT" > "$STAMP"
 fi
+# The browser tests drive Debian's Chromium (a test tool's own browser download cannot work offline).
+if [ "${SOMA_SKIP_SYSTEM_PACKAGES:-}" != 1 ] && [ ! -x /usr/bin/chromium ] && [ "$(id -u)" = 0 ] \
+        && command -v apt-get >/dev/null 2>&1; then
+    echo "soma setup: installing chromium for the browser tests (apt-get)" >&2
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) >/dev/null 2>&1 \
+        || echo "soma setup: could not install chromium; browser tests will be skipped" >&2
+fi
 export PATH="$VENV/bin:$PATH"

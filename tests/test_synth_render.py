@@ -418,20 +418,22 @@ def _cameras_seeing(rig, points, normals, max_angle_deg=60.0):
 
 def test_studio_presets_frame_the_subject_as_designed():
     tiny, demo, full = (studio.studio_preset(name, seed=3) for name in ("tiny", "demo", "studio"))
-    assert (len(tiny), len(demo), len(full)) == (6, 16, 120)
+    assert (len(tiny), len(demo), len(full)) == (6, 12, 120)
     assert isinstance(full, CameraRig) and full.up == "y" and len(set(full.names)) == 120
     axis = _axis_points()
-    for camera in tiny:  # whole body in view, filling most of the image height
+    for camera in tiny:  # the upper body in view: the axis from the hips up to the head
         pixels, _ = render.project_points(axis, camera)
-        assert ((pixels >= 0) & (pixels < [camera.width, camera.height])).all()
-        assert np.ptp(pixels[:, 1]) > 0.7 * camera.height
+        upper = axis[:, 1] > 0.9
+        assert ((pixels[upper] >= 0) & (pixels[upper] < [camera.width, camera.height])).all()
+        assert not ((pixels[:, 1] >= 0) & (pixels[:, 1] < camera.height)).all()  # the feet are out of view
     for camera in full:  # zoomed: the body is taller than the image, part of it is in view
         pixels, _ = render.project_points(axis, camera)
         assert np.ptp(pixels[:, 1]) > 1.5 * camera.height
         assert ((pixels[:, 1] >= 0) & (pixels[:, 1] < camera.height)).mean() > 0.2
     points, normals = _cylinder()
     assert _cameras_seeing(full, points, normals).min() >= 4
-    assert _cameras_seeing(demo, points, normals).min() >= 2
+    seeing = _cameras_seeing(demo, points, normals)
+    assert seeing.min() >= 1 and (seeing >= 2).mean() > 0.75  # 12 cameras: most of the body twice
     # lenses within the intended ranges; principal points near the centre
     dist = np.stack([c.dist for c in full])
     assert (dist[:, 0] >= -0.1).all() and (dist[:, 0] <= 0.05).all() and (np.abs(dist[:, 1]) <= 0.02).all()
@@ -469,7 +471,7 @@ def test_marker_pixel_size_helpers():
         assert math.hypot(on_axis[0], on_axis[2]) < 0.15  # the optical axis meets the subject's axis there (+ aim jitter)
         assert studio.marker_side_px(camera, side, on_axis[None])[0] == pytest.approx(20.0)
     assert studio.subject_marker_side_px(rig, 0.05) == pytest.approx(0.05 / sides * 20.0)
-    assert 0.04 < sides.min() and sides.max() < 0.08  # the tiny rig needs big markers
+    assert 0.02 < sides.min() and sides.max() < 0.04  # the tiny rig's close-ups need 2-4 cm markers
     assert studio.min_marker_side_m(studio.studio_preset("studio", seed=0)).max() < 0.03  # zoomed: small ones do
 
 

@@ -46,6 +46,9 @@ Top-level fields (one JSON object):
   markers         a non-empty list of objects, one per printed marker:
                     id        integer dictionary id, 0 <= id < dictionary size.
                     instance  integer >= 0; each (id, instance) pair appears once.
+                    position  optional [x, y, z]: the marker centre on the bind skin, in metres,
+                              approximate (given for every marker or for none). Binding uses it to
+                              tell the instances of a printed-twice id apart.
   atlas           optional object describing the suit's texture atlas image:
                     width, height  atlas size in pixels (positive integers).
                     image          path of the atlas image (PNG), relative to the suit file.
@@ -75,6 +78,7 @@ class Suit:
     atlas: SuitAtlas | None = None
     mesh: str | None = None
     source: Path | None = None   # the file it was read from (for resolving relative paths)
+    positions: np.ndarray | None = None  # (M, 3) approximate marker centres on the bind skin (m), or None
 
     @property
     def n_markers(self) -> int:
@@ -102,6 +106,12 @@ def save_suit(path: str | Path, suit: Suit) -> Path:
         "quiet_zone_cells": int(suit.quiet_zone_cells),
         "markers": [{"id": int(i), "instance": int(n)} for i, n in zip(suit.ids, suit.instances)],
     }
+    if suit.positions is not None:
+        positions = np.asarray(suit.positions, dtype=np.float64).reshape(-1, 3)
+        if len(positions) != len(suit.ids) or not np.isfinite(positions).all():
+            raise ValueError("suit positions must be (M, 3) finite")
+        for marker, position in zip(record["markers"], positions):
+            marker["position"] = [round(float(c), 6) for c in position]
     if suit.atlas is not None:
         record["atlas"] = {"width": int(suit.atlas.width), "height": int(suit.atlas.height),
                            "image": str(suit.atlas.image)}
@@ -157,6 +167,7 @@ def load_suit(path: str | Path) -> Suit:
         raise InputError(f"{name}: 'markers' must be a non-empty list of {{\"id\", \"instance\"}} objects")
     ids = np.empty(len(markers), dtype=np.int64)
     instances = np.empty(len(markers), dtype=np.int64)
+    positions = np.full((len(markers), 3), np.nan)
     for index, marker in enumerate(markers):
         if not isinstance(marker, dict):
             raise InputError(f"{name}: marker {index}: must be an object with 'id' and 'instance'")
@@ -166,6 +177,12 @@ def load_suit(path: str | Path) -> Suit:
             if not _is_int(marker[field]):
                 raise InputError(f"{name}: marker {index}: {field!r} must be an integer, got {marker[field]!r}")
         ids[index], instances[index] = marker["id"], marker["instance"]
+        if "position" in marker:
+            position = marker["position"]
+            if (not isinstance(position, list) or len(position) != 3 or not all(_is_number(c) for c in position)
+                    or not all(math.isfinite(c) for c in position)):
+                raise InputError(f"{name}: marker {index}: 'position' must be [x, y, z] in metres, got {position!r}")
+            positions[index] = position
     _check_markers(name, dictionary, ids, instances)
 
     atlas = None
@@ -182,7 +199,12 @@ def load_suit(path: str | Path) -> Suit:
     mesh = record.get("mesh")
     if mesh is not None and (not isinstance(mesh, str) or not mesh):
         raise InputError(f"{name}: 'mesh' must be a path, got {mesh!r}")
-    return Suit(dictionary, float(size), ids, instances, int(quiet), atlas, mesh, path)
+    has_position = ~np.isnan(positions[:, 0])
+    if has_position.any() and not has_position.all():
+        raise InputError(f"{name}: marker {int(np.argmin(has_position))}: 'position' missing; give it for every "
+                         "marker or for none")
+    return Suit(dictionary, float(size), ids, instances, int(quiet), atlas, mesh, path,
+                positions if has_position.all() else None)
 
 
 def _check_markers(name: str, dictionary: str, ids: np.ndarray, instances: np.ndarray) -> None:

@@ -60,16 +60,18 @@ class Ring:
 
 
 PRESETS: dict[str, tuple[Ring, ...]] = {
-    # 6 cameras, whole body in every view: 2.1 m of view height at 3 m, ~3 px per cm at 1280x720.
+    # 6 cameras on the upper body (the tiny preset's shots are arm exercises): 1.0 m of view height
+    # around the chest, ~7 px per cm at 1280x720, so 3 cm markers read.
     "tiny": (
-        Ring(3, 1.0, 3.0, 0.85, 2.1, 0.0),
-        Ring(3, 2.1, 3.0, 0.9, 2.1, 60.0),
+        Ring(3, 1.1, 2.4, 1.3, 1.0, 0.0),
+        Ring(3, 2.0, 2.4, 1.35, 1.0, 60.0),
     ),
-    # 16 cameras: a low ring on the legs and hips, a high ring on the trunk, arms and head, both
-    # overlapping around the hips; ~4.5 px per cm.
+    # 12 cameras (rendering time bounds the demo; 6 per ring is the fewest that sees every side of a
+    # limb twice): a low ring on the legs and hips, a high ring on the trunk, arms and head, both
+    # overlapping around the hips; ~5 px per cm.
     "demo": (
-        Ring(8, 0.7, 2.8, 0.6, 1.35, 0.0),
-        Ring(8, 2.0, 2.8, 1.2, 1.35, 22.5),
+        Ring(6, 0.7, 2.8, 0.6, 1.35, 0.0),
+        Ring(6, 2.0, 2.8, 1.2, 1.35, 30.0),
     ),
     # 120 zoomed cameras (the paper's count) on 4 rings of 30, each camera seeing ~0.8 m of the body:
     # feet and shins, knees and thighs, hips and trunk, shoulders and head; ~8 px per cm.
@@ -93,7 +95,7 @@ def studio_preset(
     fps: float = DEFAULT_FPS,
     seed: int = 0,
 ) -> CameraRig:
-    """The rig of a named preset ("tiny" 6 cameras, "demo" 16, "studio" 120); see `PRESETS` and `make_studio`."""
+    """The rig of a named preset ("tiny" 6 cameras, "demo" 12, "studio" 120); see `PRESETS` and `make_studio`."""
     if name not in PRESETS:
         raise ValueError(f"unknown studio preset {name!r}; choose one of {', '.join(PRESETS)}")
     rings = PRESETS[name]

@@ -1,0 +1,86 @@
+"""`soma synth`: a synthetic marker-suit subject whose truth is known, inside and out."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from soma_cli.errors import InputError
+from soma_cli.runtime import log
+
+
+def synth(
+    out: Path = typer.Argument(..., help="The subject folder to create.", show_default=False),
+    preset: str = typer.Option("demo", "--preset", "-p",
+                               help="tiny (tests: ~2,500 vertices, 60 big markers, 6 cameras, 2 short shots), "
+                                    "demo (one performance of each of the ten exercises per split, 16 cameras) or "
+                                    "studio (paper scale: full body, 2,310 markers, 120 cameras; no videos by "
+                                    "default)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of every random choice: the same seed gives the same subject."),
+    workers: Optional[int] = typer.Option(None, "--workers", "-j", min=1,
+                                          help="Rendering processes (default: the CPUs this process may use)."),
+    no_render: bool = typer.Option(False, "--no-render", help="Write everything but the videos."),
+    preview: bool = typer.Option(False, "--preview", help="Also write preview.png, a contact sheet of every camera."),
+    duration: Optional[float] = typer.Option(None, "--duration", min=0.5,
+                                             help="Seconds per shot (default: the preset's; 2.4 s for tiny and demo)."),
+    force: bool = typer.Option(False, "--force", help="Replace OUT if it exists."),
+) -> None:
+    """Build a complete synthetic subject in the folder OUT: the MakeHuman body (CC0) rigged with a
+    31-joint CMU skeleton in a T-pose bind shape, muscle and bone layers and individual muscles, an ArUco
+    marker suit (xatlas atlas, markers drawn in 3D tangent space), a calibrated studio, the paper's
+    exercises as BVH motions (the motion.bvh of a shot carries a markerless-mocap error; the true motion is
+    in truth/), a pose-driven true soft-tissue deformation with a per-shot load, rendered videos (one per
+    camera per shot, MJPG AVI) and the truth store truth/truth.zarr (true landmarks, per-camera visibility
+    and 2D corners, true canonical residuals and displacements, marker -> muscle assignment).
+
+    The folder layout is described in soma-formats(5), "Subject folder". The pipeline never reads truth/;
+    soma eval does, to score against it.
+    """
+    from soma_cli.formats.manifest import emit
+    from soma_cli.runtime.parallel import default_workers
+    from soma_cli.synth.subject import build_subject, presets
+
+    table = presets()
+    if preset not in table:
+        raise InputError(f"unknown preset {preset!r}; choose one of {', '.join(table)}")
+    chosen = table[preset]
+    if duration is not None:
+        from dataclasses import replace
+
+        chosen = replace(chosen, duration_s=float(duration))
+    if out.exists() and any(out.iterdir()):
+        if not force:
+            raise InputError(f"{out}: exists and is not empty; pass --force to replace it, or choose another folder")
+    if not out.parent.exists():
+        raise InputError(f"{out.parent}: folder does not exist")
+    partial = out.parent / f".{out.name}.partial"
+    if partial.exists():
+        shutil.rmtree(partial)
+    started = time.perf_counter()
+    try:
+        meta = build_subject(partial, chosen, seed=seed, workers=workers or default_workers(),
+                             render=False if no_render else None, preview=preview)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    meta_name = out.name
+    if out.exists():
+        aside = out.parent / f".{out.name}.old"
+        shutil.rmtree(aside, ignore_errors=True)
+        out.rename(aside)
+        partial.rename(out)
+        shutil.rmtree(aside, ignore_errors=True)
+    else:
+        partial.rename(out)
+    # subject.json names the folder it was written in
+    from soma_cli.formats.subject import load_subject, write_subject_json
+
+    fixed = load_subject(out).meta
+    fixed["name"] = meta_name
+    write_subject_json(out, {k: v for k, v in fixed.items() if k not in ("format", "version")})
+    log.info(f"synth: {out} done in {time.perf_counter() - started:.0f} s")
+    emit("subject", out, preset=preset, seed=seed, shots=len(meta["shots"]), **meta["counts"])
