@@ -26,3 +26,16 @@ def soma():
 @pytest.fixture
 def data_dir():
     return DATA
+
+
+@pytest.fixture(scope="session")
+def tiny_subject(tmp_path_factory):
+    """The tiny synthetic subject, built once per test session by the real CLI (about 1.5 min)."""
+    reuse = os.environ.get("SOMA_TEST_TINY_SUBJECT")  # developers: reuse a subject built earlier
+    if reuse:
+        return Path(reuse)
+    root = tmp_path_factory.mktemp("subject")
+    out = root / "tiny"
+    r = run_soma("synth", out, "--preset", "tiny", "--seed", "0", "--preview", timeout=1800)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out

@@ -136,7 +136,7 @@ def marker_view_geometry(landmarks: np.ndarray, rig) -> tuple[np.ndarray, np.nda
     """Projected black side (px) and view angle (deg) of every marker: landmarks (T, 4M, 3) -> (T, C, M) x2.
 
     The side is the mean of the four projected edge lengths; the angle is between the marker's normal (from
-    its corners: (c1 - c3) x (c2 - c0) points out of the skin for OpenCV corner order seen from outside) and
+    its corners: (c2 - c0) x (c1 - c3) points out of the skin for OpenCV corner order seen from outside) and
     the ray to the camera."""
     from soma_cli.capture.camera_model import camera_centres, project
 
@@ -145,7 +145,7 @@ def marker_view_geometry(landmarks: np.ndarray, rig) -> tuple[np.ndarray, np.nda
     M = corners.shape[1]
     pixels = project(landmarks.reshape(-1, 3), rig.K, rig.dist, rig.R, rig.t).reshape(len(rig), T, M, 4, 2)
     edges = np.linalg.norm(pixels - np.roll(pixels, -1, axis=3), axis=-1).mean(-1)  # (C, T, M)
-    normal = np.cross(corners[:, :, 1] - corners[:, :, 3], corners[:, :, 2] - corners[:, :, 0])
+    normal = np.cross(corners[:, :, 2] - corners[:, :, 0], corners[:, :, 1] - corners[:, :, 3])
     normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
     centre = corners.mean(axis=2)                                             # (T, M, 3)
     to_camera = camera_centres(rig.R, rig.t)[:, None, None, :] - centre[None]  # (C, T, M, 3)

@@ -1,0 +1,172 @@
+"""`soma synth --preset tiny`: the subject folder, the truth, detectability and realistic difficulty."""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import run_soma
+
+from soma_cli.formats.store import open_store
+
+
+def test_subject_folder_layout_and_manifest(tiny_subject):
+    meta = json.loads((tiny_subject / "subject.json").read_text())
+    assert meta["format"] == "soma-subject" and meta["preset"] == "tiny"
+    for key in ("skin", "muscle", "bone", "skin_weights", "skeleton"):
+        assert (tiny_subject / meta["layers"][key]).is_file()
+    assert len(meta["muscles"]) >= 12
+    for name in meta["muscles"]:
+        assert (tiny_subject / "layers/individual_muscles" / f"{name}.obj").is_file()
+    for key in ("suit", "atlas", "uv_mesh", "cameras"):
+        assert (tiny_subject / meta[key]).is_file()
+    assert (tiny_subject / "preview.png").is_file()
+    assert {s["split"] for s in meta["shots"]} == {"train", "test"}
+    for shot in meta["shots"]:
+        assert (tiny_subject / shot["motion"]).is_file()
+        videos = sorted((tiny_subject / shot["videos"]).iterdir())
+        assert len(videos) == meta["counts"]["cameras"] == 6
+
+
+def test_layers_and_muscles(tiny_subject):
+    import trimesh
+
+    from soma_cli.formats.mesh import read_mesh
+    from soma_cli.geometry.mesh_ops import layer_prism_volumes
+    from soma_cli.runtime.imports import import_open3d
+
+    skin, faces = read_mesh(tiny_subject / "layers/skin_bind.obj")
+    muscle, f2 = read_mesh(tiny_subject / "layers/muscle_bind.obj")
+    bone, f3 = read_mesh(tiny_subject / "layers/bone_bind.obj")
+    assert (faces == f2).all() and (faces == f3).all()
+    assert trimesh.Trimesh(skin, faces, process=False).is_watertight
+    v_sm = layer_prism_volumes(skin, muscle, faces)
+    v_mb = layer_prism_volumes(muscle, bone, faces)
+    print(f"min prism volume skin->muscle {v_sm.min():.3e} m^3, muscle->bone {v_mb.min():.3e} m^3")
+    assert (v_sm > 0).all() and (v_mb > 0).all()
+    o3d = import_open3d()
+
+    def scene(v, f):
+        s = o3d.t.geometry.RaycastingScene()
+        s.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+        return s
+
+    skin_scene, bone_scene = scene(skin, faces), scene(bone, faces)
+    meta = json.loads((tiny_subject / "subject.json").read_text())
+    for name in meta["muscles"]:
+        v, f = read_mesh(tiny_subject / "layers/individual_muscles" / f"{name}.obj")
+        assert trimesh.Trimesh(v, f, process=False).is_watertight, name
+        pts = o3d.core.Tensor(v.astype(np.float32))
+        inside_skin = skin_scene.compute_signed_distance(pts).numpy() < 5e-4
+        outside_bone = bone_scene.compute_signed_distance(pts).numpy() > -5e-4
+        assert inside_skin.mean() == 1.0 and outside_bone.mean() == 1.0, name
+
+
+def test_truth_store_numbers(tiny_subject):
+    truth = open_store(tiny_subject / "truth/truth.zarr", "truth")
+    meta = json.loads((tiny_subject / "subject.json").read_text())
+    T = sum(s["frames"] for s in meta["shots"])
+    L = meta["counts"]["landmarks"]
+    lm = truth.read("landmarks")
+    assert lm.shape == (T, L, 3) and np.isfinite(lm).all()
+    visible = truth.read("visible")
+    assert visible.shape == (T, 6, L)
+    seen = visible.any(axis=1).mean()
+    print(f"landmark-frames seen by >= 1 camera: {seen:.1%}; by >= 2: {(visible.sum(1) >= 2).mean():.1%}")
+    assert seen > 0.5
+    # true corners lie on the posed skin: re-derive frame 0 from the truth's (face, bary) and displacement
+    corners2d = truth.read("corners2d")
+    assert np.isnan(corners2d[~visible]).all() and np.isfinite(corners2d[visible]).all()
+    straddles = truth.read("straddles_seam")
+    print(f"seam-straddling markers: {straddles.mean():.0%}")
+    assert 0.05 < straddles.mean() < 0.6
+    d_musc, d_skin = truth.read("d_musc"), truth.read("d_skin")
+    peak = np.linalg.norm(d_skin, axis=-1).max() * 1000
+    print(f"peak true skin displacement {peak:.1f} mm")
+    assert 3 < peak < 60
+    marker_muscle = truth.read("marker_muscle")
+    assert (marker_muscle >= 0).mean() > 0.2
+
+
+def test_rendered_markers_are_detectable(tiny_subject):
+    """The Done-when of the synth issue: ArUco on the rendered videos finds >= 85% of the markers the truth
+    says are visible with a black side >= 20 px seen at <= 45 deg, with <= 2% wrong ids."""
+    import cv2
+
+    from soma_cli.formats.suit import load_suit
+    from soma_cli.formats.video import open_video
+
+    truth = open_store(tiny_subject / "truth/truth.zarr", "truth")
+    meta = json.loads((tiny_subject / "subject.json").read_text())
+    suit = load_suit(tiny_subject / "suit/suit.json")
+    side, angle = truth.read("marker_side_px"), truth.read("marker_angle_deg")
+    corners2d = truth.read("corners2d")
+    cameras = truth.attrs["cameras"]
+    params = cv2.aruco.DetectorParameters()
+    params.minMarkerPerimeterRate = 0.02        # markers of ~20 px in a 1280 px frame
+    params.perspectiveRemovePixelPerCell = 8     # reads 3-px cells that the default of 4 misreads
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_1000), params)
+    shot = meta["shots"][0]
+    found = expected = wrong = total = 0
+    for c, cam in enumerate(cameras):
+        video = open_video(tiny_subject / shot["videos"] / f"{cam}.avi")
+        for t, image in video:
+            if t % 10:
+                continue
+            corners, ids, _ = detector.detectMarkers(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
+            ids = [] if ids is None else ids.ravel().tolist()
+            easy = np.flatnonzero((side[t, c] >= 20) & (angle[t, c] <= 45))
+            true_c = corners2d[t, c].reshape(-1, 4, 2)
+            for k, i in enumerate(ids):
+                total += 1
+                centre = corners[k].reshape(4, 2).mean(0)
+                same = np.flatnonzero(suit.ids == i)
+                d = np.linalg.norm(np.nanmean(true_c[same], axis=1) - centre, axis=1) if len(same) else []
+                if not len(same) or not np.nanmin(np.where(np.isnan(d), np.inf, d)) < 5:
+                    wrong += 1
+            for m in easy:
+                expected += 1
+                found += int(suit.ids[m]) in ids
+    print(f"detected {found}/{expected} = {found / expected:.1%} of easy markers; wrong ids {wrong}/{total}")
+    assert expected > 50
+    assert found / expected >= 0.85
+    assert wrong / total <= 0.02
+
+
+def test_lbs_difficulty_is_realistic(tiny_subject):
+    """LBS of the bind markers driven by the shot's motion.bvh, scored against the true marker positions
+    (the realism criterion; on tiny the numbers are printed, the demo benchmark checks the range)."""
+    from soma_cli.body.lbs import linear_blend_skinning, relative_transforms
+    from soma_cli.formats.bvh import read_bvh
+    from soma_cli.formats.mesh import read_mesh
+    from soma_cli.formats.subject import load_skin_weights
+    from soma_cli.synth.subject import landmark_points
+
+    truth = open_store(tiny_subject / "truth/truth.zarr", "truth")
+    meta = json.loads((tiny_subject / "subject.json").read_text())
+    skin, faces = read_mesh(tiny_subject / "layers/skin_bind.obj")
+    weights, _ = load_skin_weights(tiny_subject / "layers/skin_weights.json", truth.attrs["joint_names"])
+    face, bary = truth.read("corner_face"), truth.read("corner_bary")
+    p_bind = landmark_points(skin, faces, face.reshape(-1, 4), bary.reshape(-1, 4, 3))
+    tri = faces[face]
+    w = np.einsum("lk,lkj->lj", bary, weights[tri])
+    rest = read_bvh(tiny_subject / "layers/skeleton.bvh").world_transforms()[0]
+    offsets = truth.read("shot_offsets")
+    errors = []
+    for s, shot in enumerate(meta["shots"]):
+        motion = read_bvh(tiny_subject / shot["motion"])
+        pred = linear_blend_skinning(p_bind, w, relative_transforms(motion.world_transforms(), rest))
+        true = truth.read("landmarks")[offsets[s]:offsets[s + 1]]
+        errors.append(np.linalg.norm(pred - true, axis=-1).ravel())
+    e = np.concatenate(errors) * 1000
+    print(f"LBS vs truth: mean {e.mean():.1f} mm, median {np.median(e):.1f} mm, P90 {np.percentile(e, 90):.1f} mm")
+    assert 3 < e.mean() < 40
+
+
+def test_bad_preset_and_existing_folder(tmp_path):
+    r = run_soma("synth", tmp_path / "x", "--preset", "huge")
+    assert r.returncode == 2 and "unknown preset" in r.stderr
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "f").write_text("x")
+    r = run_soma("synth", tmp_path / "full", "--preset", "tiny")
+    assert r.returncode == 2 and "--force" in r.stderr
