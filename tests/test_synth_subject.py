@@ -100,11 +100,16 @@ def test_rendered_markers_are_detectable(tiny_subject):
     meta = json.loads((tiny_subject / "subject.json").read_text())
     suit = load_suit(tiny_subject / "suit/suit.json")
     side, angle = truth.read("marker_side_px"), truth.read("marker_angle_deg")
-    corners2d = truth.read("corners2d")
+    from soma_cli.capture.camera_model import project
+    from soma_cli.formats.cameras import load_cameras
+
+    rig = load_cameras(tiny_subject / "cameras.json")
+    landmarks = truth.read("landmarks")
     cameras = truth.attrs["cameras"]
     params = cv2.aruco.DetectorParameters()
     params.minMarkerPerimeterRate = 0.02        # markers of ~20 px in a 1280 px frame
     params.perspectiveRemovePixelPerCell = 8     # reads 3-px cells that the default of 4 misreads
+    params.maxErroneousBitsInBorderRate = 0.1    # a stricter black border keeps misreads rare (no error correction)
     detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_1000), params)
     shot = meta["shots"][0]
     found = expected = wrong = total = 0
@@ -116,14 +121,15 @@ def test_rendered_markers_are_detectable(tiny_subject):
             corners, ids, _ = detector.detectMarkers(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
             ids = [] if ids is None else ids.ravel().tolist()
             easy = np.flatnonzero((side[t, c] >= 20) & (angle[t, c] <= 45))
-            true_c = corners2d[t, c].reshape(-1, 4, 2)
+            # a read is right when a marker with that id projects (visible or not) within 5 px of it
+            cam_ = rig[c]
+            true_c = project(landmarks[t], cam_.K[None], cam_.dist[None], cam_.R[None], cam_.t[None])[0].reshape(-1, 4, 2)
             for k, i in enumerate(ids):
                 total += 1
-                centre = corners[k].reshape(4, 2).mean(0)
+                centre = np.asarray(corners[k]).reshape(4, 2).mean(0)
                 same = np.flatnonzero(suit.ids == i)
-                d = np.linalg.norm(np.nanmean(true_c[same], axis=1) - centre, axis=1) if len(same) else []
-                if not len(same) or not np.nanmin(np.where(np.isnan(d), np.inf, d)) < 5:
-                    wrong += 1
+                d = np.linalg.norm(true_c[same].mean(axis=1) - centre, axis=1) if len(same) else np.array([np.inf])
+                wrong += int(not np.nanmin(np.where(np.isnan(d), np.inf, d)) < 5)
             for m in easy:
                 expected += 1
                 found += int(suit.ids[m]) in ids
