@@ -20,7 +20,14 @@ from soma_cli.runtime import log
 
 # (subcommand, module under soma_cli.commands, function). Order is the order of `soma --help`.
 COMMANDS: list[tuple[str, str, str]] = [
+    ("synth", "synth", "synth"),
     ("info", "info", "info"),
+    ("detect", "detect", "detect"),
+    ("triangulate", "triangulate", "triangulate"),
+    ("filter", "filter", "filter"),
+    ("annotate", "annotate", "annotate"),
+    ("bind", "bind", "bind"),
+    ("residuals", "residuals", "residuals"),
 ]
 
 app = typer.Typer(

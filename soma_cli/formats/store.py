@@ -51,20 +51,36 @@ def _a(dtype, dims, doc, required=True):
 SCHEMAS: dict[str, StoreSchema] = {
     "detections": StoreSchema(
         "detections",
-        "2D ArUco marker detections, columnar: storage grows with the number of detections.",
+        "2D marker detections (soma detect), columnar: storage grows with the number of detections. Rows are "
+        "sorted by camera, frame, detected before gap-filled, id. Imported OpenPose keypoints (soma detect "
+        "--openpose) use the same layout with 4 keypoints per row: keypoint k is landmark k.",
         {
-            "camera": _a("int16", ["D"], "camera index into attrs.cameras"),
-            "frame": _a("int32", ["D"], "frame index"),
-            "marker": _a("int32", ["D"], "suit marker index (landmark = 4*marker + corner); -1 = id not on the suit"),
-            "marker_id": _a("int16", ["D"], "decoded dictionary id"),
-            "corners": _a("float32", ["D", 4, 2], "corner pixels (x, y), distorted image coordinates, OpenCV order"),
-            "quality": _a("float32", ["D", 4], "per-corner quality in [0, 1]; NaN = unknown"),
+            "camera": _a("int16", ["D"], "camera index into attrs.cameras (and into the embedded calibration)"),
+            "frame": _a("int32", ["D"], "frame index, 0 = the first frame of every camera"),
+            "marker": _a("int32", ["D"], "suit marker index (landmark = 4*marker + corner); -1 = id not on the "
+                                         "suit (kept, never gap-filled); -2 = id printed more than once on the "
+                                         "suit (triangulation picks the copy; never gap-filled)"),
+            "marker_id": _a("int16", ["D"], "decoded dictionary id (OpenPose: the keypoint group, k // 4)"),
+            "corners": _a("float32", ["D", 4, 2], "corner pixels (x, y), distorted image coordinates, pixel "
+                                                  "centres at integers, OpenCV order (top-left, top-right, "
+                                                  "bottom-right, bottom-left of the marker image); NaN = "
+                                                  "landmark not seen (OpenPose rows)"),
+            "quality": _a("float32", ["D", 4], "per-corner quality in [0, 1]: 1 / (1 + (e / 0.25 px)^2), e the "
+                                               "RMS residual of the two edge-line fits meeting at the corner; 0 = "
+                                               "sub-pixel refinement failed (OpenCV's contour corner); gap-filled "
+                                               "rows interpolate it; OpenPose: the keypoint likelihood; NaN = unknown"),
             "filled": _a("bool", ["D"], "True where the detection was made by 2D gap filling"),
-            "offsets": _a("int64", ["C", "T1"], "row offsets: detections of camera c, frame t are rows offsets[c,t]:offsets[c,t+1]"),
+            "offsets": _a("int64", ["C", "T1"], "row offsets: detections of camera c, frame t are rows "
+                                                "offsets[c,t]:offsets[c,t+1]"),
+            "decoded": _a("bool", ["C", "T"], "True where the camera's frame was read; False: corrupt, "
+                                              "unreadable or past the end of that camera's video", False),
         },
         {"cameras": "camera names, in index order", "image_sizes": "[[width, height], ...] per camera",
-         "fps": "frame rate (Hz)", "n_frames": "number of frames", "dictionary": "ArUco dictionary name",
-         "calibration": "the cameras JSON this store was detected against (embedded)"},
+         "fps": "frame rate (Hz)", "n_frames": "number of frames T",
+         "dictionary": "ArUco dictionary name (or custom dictionary file; \"openpose\" for imported keypoints)",
+         "calibration": "the cameras JSON this store was detected against (embedded), cameras in store order",
+         "n_markers": "markers M: the suit's, or (no suit) the dictionary's size; OpenPose: ceil(K / 4)",
+         "n_landmarks": "landmarks L = 4 M (OpenPose: the number of keypoints K)"},
     ),
     "tracks": StoreSchema(
         "tracks",
@@ -79,40 +95,68 @@ SCHEMAS: dict[str, StoreSchema] = {
     ),
     "canonical": StoreSchema(
         "canonical",
-        "The subject's canonical template: layers, skinning, skeleton, bound markers and muscles.",
+        "The subject's canonical template (soma bind): layers, skinning, skeleton, bound markers and muscles. "
+        "Landmark k = 4 m + c is corner c (OpenCV order) of suit marker m. Further attributes soma bind writes: "
+        "n_markers (M), n_landmarks (L = 4 M), n_bound_markers, n_missing_markers, missing_markers "
+        "([[id, instance], ...] not bound), n_landmarks_without_muscle (bound landmarks whose ray reaches no "
+        "muscle), dictionary, marker_size_m, annotation (the annotation JSON used, or \"detected\" when the "
+        "atlas was searched automatically), skeleton_units_m (metres per unit of the skeleton BVH).",
         {
             "skin": _a("float32", ["N", 3], "skin layer vertices in the bind pose (m)"),
             "muscle": _a("float32", ["N", 3], "muscle layer vertices (same topology)"),
             "bone": _a("float32", ["N", 3], "bone layer vertices (same topology)"),
-            "faces": _a("int32", ["F", 3], "triangles shared by the three layers"),
-            "skin_weights": _a("float32", ["N", "J"], "LBS weights, rows sum to 1"),
-            "joint_parents": _a("int32", ["J"], "parent index, -1 for the root"),
-            "joint_offsets": _a("float32", ["J", 3], "rest offsets from the parent (m)"),
-            "bind_transforms": _a("float32", ["J", 4, 4], "world transforms of the joints in the bind pose"),
-            "p_bind": _a("float32", ["L", 3], "bound landmark positions on the skin; NaN = not bound"),
+            "faces": _a("int32", ["F", 3], "triangles shared by the three layers, counter-clockwise from outside"),
+            "skin_weights": _a("float32", ["N", "J"], "LBS weights, rows sum to 1, columns in joint order"),
+            "joint_parents": _a("int32", ["J"], "parent index, -1 for the root; parents before children"),
+            "joint_offsets": _a("float32", ["J", 3], "rest offsets from the parent (m): the skeleton BVH's OFFSETs"),
+            "bind_transforms": _a("float32", ["J", 4, 4], "world transforms of the joints in the bind pose: frame 0 "
+                                                          "of the skeleton BVH (rest = bind pose)"),
+            "p_bind": _a("float32", ["L", 3], "bound landmark positions on the skin, sum_i bary_i v_i (m); NaN = "
+                                              "not bound (marker not annotated)"),
             "marker_face": _a("int32", ["L"], "skin face of each landmark; -1 = not bound"),
-            "marker_bary": _a("float32", ["L", 3], "barycentric coordinates in that face"),
-            "marker_weights": _a("float32", ["L", "J"], "landmark LBS weights"),
-            "muscle_of": _a("int32", ["L"], "individual muscle under the landmark; -1 = none"),
+            "marker_bary": _a("float32", ["L", 3], "barycentric coordinates in that face; NaN = not bound"),
+            "marker_weights": _a("float32", ["L", "J"], "landmark LBS weights: the same barycentric blend of the "
+                                                        "skin weights; NaN = not bound"),
+            "muscle_of": _a("int32", ["L"], "individual muscle under the landmark (first hit of the ray along the "
+                                            "negative face normal, the bone layer a barrier); -1 = none"),
+            "marker_normal": _a("float32", ["L", 3], "unit outward normal of the landmark's skin face; NaN = not "
+                                                     "bound", False),
+            "suit_markers": _a("int32", ["M", 2], "(id, instance) of each suit marker, in suit order", False),
+            "atlas_corners": _a("float32", ["M", 4, 2], "the marker corners in the texture atlas (pixels x, y) the "
+                                                        "binding used; NaN = marker missing", False),
+            "marker_source": _a("uint8", ["M"], "0 missing, 1 detected in the atlas, 2 annotated by hand", False),
             "muscle_vertices": _a("float32", ["Nm", 3], "individual-muscle vertices, concatenated", False),
             "muscle_faces": _a("int32", ["Fm", 3], "their triangles (indices local to each muscle)", False),
             "muscle_vertex_offsets": _a("int64", ["K1"], "vertex range of muscle k: offsets[k]:offsets[k+1]", False),
             "muscle_face_offsets": _a("int64", ["K1"], "face range of muscle k", False),
-            "muscle_bind_face": _a("int32", ["Nm"], "muscle-layer face each muscle vertex is bound to", False),
+            "muscle_bind_face": _a("int32", ["Nm"], "muscle-layer face each muscle vertex is bound to (closest "
+                                                    "point)", False),
             "muscle_bind_bary": _a("float32", ["Nm", 3], "barycentric coordinates of the binding", False),
-            "muscle_bind_offset": _a("float32", ["Nm", 3], "offset from the bound point (m), in the bind pose", False),
+            "muscle_bind_offset": _a("float32", ["Nm", 3], "offset u - u_proj from the bound point (m), in the bind "
+                                                           "pose", False),
         },
-        {"joint_names": "joint names in BVH order", "muscle_names": "individual muscle names"},
+        {"joint_names": "joint names in BVH order", "muscle_names": "individual muscle names, in index order"},
     ),
     "residuals": StoreSchema(
         "residuals",
-        "Canonical marker residuals of one shot (the paper's inverse-blended residuals).",
+        "Canonical marker residuals of one shot (soma residuals; the paper's inverse-blended residuals, Eq. "
+        "inverse residual). Frame i is frame track_frames[0] + i of the tracks store. Further attributes soma "
+        "residuals writes: track_frames ([start, stop) in the tracks store), motion (the BVH path), motion_fps, "
+        "motion_offset (the motion frame at track frame 0), resampled (the motion was resampled to the tracks' "
+        "rate), bvh_units_m, n_landmarks, visible_fraction, median_delta_mm.",
         {
-            "pose6d": _a("float32", ["T", "J", 6], "local joint rotations, continuous 6D (first two columns of R)"),
-            "root_translation": _a("float32", ["T", 3], "root position (m)"),
-            "features": _a("float32", ["T", "P"], "pose features (R_rel - I) of the non-root joints, P = 9(J-1)"),
-            "delta": _a("float32", ["T", "L", 3], "canonical residuals (m); NaN where not visible"),
-            "mask": _a("bool", ["T", "L"], "visible"),
+            "pose6d": _a("float32", ["T", "J", 6], "local joint rotations of the BVH, continuous 6D (first two "
+                                                   "columns of R)"),
+            "root_translation": _a("float32", ["T", 3], "root joint world position (m)"),
+            "features": _a("float32", ["T", "P"], "pose features (R_rest^T R - I) of the non-root joints, row-major, "
+                                                  "P = 9(J-1)"),
+            "delta": _a("float32", ["T", "L", 3], "canonical residuals (sum_j w_j R_j)^-1 (p* - p(theta)) (m); NaN "
+                                                  "where not visible"),
+            "mask": _a("bool", ["T", "L"], "visible: observed (finite track), bound (finite p_bind) and an invertible "
+                                           "blended rotation"),
+            "transforms": _a("float32", ["T", "J", 4, 4], "joint world transforms relative to the bind pose, "
+                                                          "G_j(theta_t) G_j(bind)^-1 (m): the [R_j t_j] of Eq. LBS",
+                             False),
         },
         {"fps": "frame rate (Hz)", "shot": "shot name", "joint_names": "joint names"},
     ),

@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# The main job: the whole soma pipeline on the built-in synthetic subject, ending in an evaluation table.
+#
+#   bash examples/pipeline.sh [PRESET [WORK_DIR]]     (default: demo out/demo)
+#
+# synth -> annotate -> bind; then per shot: detect | triangulate | filter | residuals; then the scores
+# of the reconstructed tracks and residuals against the subject's ground truth.
+set -euo pipefail
+PRESET="${1:-demo}"
+WORK="${2:-out/$PRESET}"
+SUBJECT="$WORK/subject"
+mkdir -p "$WORK"
+
+soma synth "$SUBJECT" --preset "$PRESET" --preview --force >"$WORK/synth.json"
+soma annotate "$SUBJECT/suit/suit_atlas.png" --mesh "$SUBJECT/suit/skin_bind_uv.obj" --suit "$SUBJECT/suit/suit.json" \
+    -o "$WORK/annotation.json" --force >"$WORK/annotate.json"
+soma bind "$SUBJECT" --annotation "$WORK/annotation.json" -o "$WORK/canonical.zarr" --force >"$WORK/bind.json"
+
+shots=$(python -c 'import json, sys; print(" ".join(s["name"] for s in json.load(open(sys.argv[1]))["shots"]))' \
+    "$SUBJECT/subject.json")
+for shot in $shots; do
+    soma detect "$SUBJECT/shots/$shot/videos" --suit "$SUBJECT/suit/suit.json" --threshold-windows 7,15 \
+            -o "$WORK/$shot.detections.zarr" --force \
+        | soma triangulate -o "$WORK/$shot.tracks.zarr" --force \
+        | soma filter -o "$WORK/$shot.filtered.zarr" --force \
+        | soma residuals --bind "$WORK/canonical.zarr" --motion "$SUBJECT/shots/$shot/motion.bvh" --bvh-units m \
+            -o "$WORK/$shot.residuals.zarr" --force >"$WORK/$shot.residuals.json"
+done
+
+python "$(dirname "$0")/score_capture.py" "$SUBJECT" "$WORK"

@@ -1,0 +1,161 @@
+"""Running independent tasks on local worker processes or on a Dask cluster.
+
+`run_tasks(function, tasks, workers=..., scheduler=...)` calls `function(task)` for every task and
+yields `(index, result)` as tasks finish (in any order; the caller puts results where they belong).
+`function` must be a module-level function and tasks and results picklable: they travel to other
+processes (or machines) and back.
+
+- workers == 1 and no scheduler: in this process, in order (no pickling, OpenCV keeps its threads).
+- Local (the default): a pool of `workers` processes started with the *spawn* method. Fork is not
+  used: a process forked after OpenCV (or torch) started its thread pool can deadlock in the child.
+  Workers ignore Ctrl-C (the parent stops them), and run one thread each (`limit_threads`) since
+  the pool already uses every core.
+- Dask (`scheduler` ADDRESS, or the DASK_SCHEDULER_ADDRESS environment variable): a
+  dask.distributed.Client connected to that scheduler; the cluster's workers must be able to import
+  soma_cli (the same version). Each task starts with `limit_threads` too.
+Task overhead is ~2 ms on Dask and ~1 ms locally, plus the pool's start (~0.5-1 s): tasks should
+take >= 100 ms (for detection: frame ranges, not single frames).
+
+`default_workers(n_tasks)` is the number of worker processes when none is given: the CPUs this
+process may use (os.sched_getaffinity), at most the number of tasks.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+from collections.abc import Callable, Iterator, Sequence
+
+from soma_cli.errors import InputError
+
+SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
+DEFAULT_WORKERS_RULE = "the number of CPUs this process may use, at most the number of tasks"
+
+_threads_limited = False
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on (the affinity mask, e.g. a container's or taskset's limit)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def default_workers(n_tasks: int | None = None) -> int:
+    """DEFAULT_WORKERS_RULE: usable CPUs, at most n_tasks (>= 1)."""
+    count = usable_cpus()
+    if n_tasks is not None:
+        count = min(count, max(1, int(n_tasks)))
+    return count
+
+
+def scheduler_address(option: str | None) -> str | None:
+    """The Dask scheduler to use: the option, else DASK_SCHEDULER_ADDRESS, else None (local)."""
+    if option:
+        return option
+    value = os.environ.get(SCHEDULER_ENV, "").strip()
+    return value or None
+
+
+def limit_threads() -> None:
+    """One thread per worker process for OpenCV, BLAS/OpenMP and torch (once per process).
+
+    OpenCV ignores OMP_NUM_THREADS but reads OPENCV_FOR_THREADS_NUM when it is imported; a cv2 or
+    torch imported already is limited directly. Nothing is imported here (cv2 costs ~0.3 s, torch
+    seconds, for tasks that may not need them).
+    """
+    global _threads_limited
+    if _threads_limited:
+        return
+    import sys
+
+    for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM"):
+        os.environ[variable] = "1"
+    cv2 = sys.modules.get("cv2")
+    if cv2 is not None:
+        cv2.setNumThreads(1)
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
+    _threads_limited = True
+
+
+def _init_local_worker() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    limit_threads()
+
+
+def _call_indexed(job):
+    function, index, task = job
+    return index, function(task)
+
+
+def _call_single_threaded(function, task):
+    limit_threads()
+    return function(task)
+
+
+def run_tasks(function: Callable, tasks: Sequence, *, workers: int | None = None,
+              scheduler: str | None = None) -> Iterator[tuple[int, object]]:
+    """Run `function(task)` for every task; yield (index into tasks, result) as each finishes.
+
+    workers: local processes (None: default_workers(len(tasks))); scheduler: a Dask scheduler address
+    (see scheduler_address; `workers` is then ignored). An exception raised by a task is raised here
+    (the remaining tasks are cancelled). Closing the generator early, or Ctrl-C, stops the workers.
+    """
+    tasks = list(tasks)
+    if not tasks:
+        return
+    if scheduler:
+        yield from _run_dask(function, tasks, scheduler)
+        return
+    count = default_workers(len(tasks)) if workers is None else int(workers)
+    if count < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    count = min(count, len(tasks))
+    if count == 1:
+        for index, task in enumerate(tasks):
+            yield index, function(task)
+        return
+    yield from _run_local(function, tasks, count)
+
+
+def _run_local(function, tasks, count):
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")
+    pool = context.Pool(count, initializer=_init_local_worker)
+    finished = False
+    try:
+        jobs = [(function, index, task) for index, task in enumerate(tasks)]
+        for index, result in pool.imap_unordered(_call_indexed, jobs, chunksize=1):
+            yield index, result
+        finished = True
+    finally:
+        if finished:
+            pool.close()
+        else:
+            pool.terminate()  # an error, Ctrl-C or an abandoned generator: stop the running tasks now
+        pool.join()
+
+
+def _run_dask(function, tasks, address):
+    try:
+        from dask.distributed import Client, as_completed
+    except ImportError:
+        raise InputError("--scheduler needs dask.distributed: pip install 'dask[distributed]'") from None
+    try:
+        client = Client(address, timeout="20s")
+    except (OSError, TimeoutError) as error:
+        raise InputError(f"cannot connect to the Dask scheduler at {address}: {error}") from None
+    futures = []
+    try:
+        futures = client.map(_call_single_threaded, [function] * len(tasks), tasks, pure=False)
+        position = {future.key: index for index, future in enumerate(futures)}
+        for future in as_completed(futures):
+            yield position[future.key], future.result()
+    finally:
+        for future in futures:
+            future.cancel()
+        client.close()
