@@ -3,15 +3,18 @@
 #
 #   bash examples/pipeline.sh [PRESET [WORK_DIR]]     (default: demo out/demo)
 #
+# SOMA_SUBJECT=DIR uses an existing subject folder instead of making one with soma synth.
 # synth -> annotate -> bind; then per shot: detect | triangulate | filter | residuals; then the scores
 # of the reconstructed tracks and residuals against the subject's ground truth.
 set -euo pipefail
 PRESET="${1:-demo}"
 WORK="${2:-out/$PRESET}"
-SUBJECT="$WORK/subject"
+SUBJECT="${SOMA_SUBJECT:-$WORK/subject}"
 mkdir -p "$WORK"
 
-soma synth "$SUBJECT" --preset "$PRESET" --preview --force >"$WORK/synth.json"
+if [ -z "${SOMA_SUBJECT:-}" ]; then
+    soma synth "$SUBJECT" --preset "$PRESET" --preview --force >"$WORK/synth.json"
+fi
 soma annotate "$SUBJECT/suit/suit_atlas.png" --mesh "$SUBJECT/suit/skin_bind_uv.obj" --suit "$SUBJECT/suit/suit.json" \
     -o "$WORK/annotation.json" --force >"$WORK/annotate.json"
 soma bind "$SUBJECT" --annotation "$WORK/annotation.json" -o "$WORK/canonical.zarr" --force >"$WORK/bind.json"

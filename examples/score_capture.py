@@ -3,7 +3,8 @@
     python examples/score_capture.py SUBJECT WORK
 
 For every shot: the filtered 3D tracks (WORK/SHOT.filtered.zarr) against the true landmarks (median, p95,
-share farther than 20 mm, share of the landmarks seen by >= 2 cameras that were reconstructed), the bound
+share farther than 20 mm, and the share of the landmark-frames whose correct id was detected in >= 2 cameras
+(WORK/SHOT.detections.zarr, a detection within 5 px of the true corner) that were reconstructed), the bound
 markers (WORK/canonical.zarr) against the true corners, and the LBS baseline (the bind markers driven by the
 shot's motion.bvh) against the true landmarks (mean, median, P90, the paper's LBS row).
 """
@@ -19,13 +20,28 @@ from rich.table import Table
 from soma_cli.formats.store import open_store
 
 
+def correctly_detected_views(detections, corners2d: np.ndarray) -> np.ndarray:
+    """(T, L) number of cameras that detected each landmark's marker with its right id, the corner within
+    5 px of the truth (corners2d: (T, C, L, 2), NaN where not visible)."""
+    T, C, L = corners2d.shape[:3]
+    camera, frame, marker = detections.read("camera"), detections.read("frame"), detections.read("marker")
+    corners = detections.read("corners").astype(np.float64)
+    keep = (marker >= 0) & (frame < T) & ~detections.read("filled")
+    camera, frame, marker, corners = camera[keep], frame[keep], marker[keep], corners[keep]
+    landmark = 4 * marker[:, None] + np.arange(4)                       # (D, 4)
+    true = corners2d[frame[:, None], camera[:, None], landmark]          # (D, 4, 2)
+    right = np.linalg.norm(corners - true, axis=-1) < 5.0                 # NaN truth -> False
+    counts = np.zeros((T, L), dtype=np.int64)
+    np.add.at(counts, (np.repeat(frame, 4), landmark.ravel()), right.ravel())
+    return counts
+
+
 def main(subject: Path, work: Path) -> None:
     meta = json.loads((subject / "subject.json").read_text())
     truth = open_store(subject / "truth/truth.zarr", "truth")
     canonical = open_store(work / "canonical.zarr", "canonical")
     offsets = truth.read("shot_offsets")
     landmarks = truth.read("landmarks")
-    visible = truth.read("visible")
     table = Table(title=f"soma on the synthetic {meta['preset']} subject: tracks and LBS against the truth (mm)")
     for column in ("shot", "split", "frames", "track median", "track p95", "> 20 mm", "reconstructed",
                    "LBS mean", "LBS median", "LBS P90"):
@@ -42,7 +58,8 @@ def main(subject: Path, work: Path) -> None:
         tracks = open_store(work / f"{shot['name']}.filtered.zarr", "tracks").read("points").astype(np.float64)
         n = min(len(true), len(tracks))
         err = np.linalg.norm(tracks[:n] - true[:n], axis=-1) * 1000
-        seen2 = visible[offsets[s]:offsets[s + 1]].sum(axis=1)[:n] >= 2
+        seen2 = correctly_detected_views(open_store(work / f"{shot['name']}.detections.zarr", "detections"),
+                                         truth.read("corners2d")[offsets[s]:offsets[s + 1]])[:n] >= 2
         e = err[np.isfinite(err)]
         motion = read_bvh(subject / shot["motion"])
         bound = np.isfinite(p_bind).all(axis=1)
@@ -56,7 +73,7 @@ def main(subject: Path, work: Path) -> None:
     e, lbs = np.concatenate(all_err), np.concatenate(all_lbs)
     table.add_row("all", "", "", f"{np.median(e):.2f}", f"{np.percentile(e, 95):.2f}", f"{(e > 20).mean():.2%}", "",
                   f"{lbs.mean():.1f}", f"{np.median(lbs):.1f}", f"{np.percentile(lbs, 90):.1f}")
-    Console().print(table)
+    Console(width=150).print(table)
     bound = np.isfinite(p_bind).all(axis=1)
     face, bary = truth.read("corner_face"), truth.read("corner_bary")
     from soma_cli.formats.mesh import read_mesh

@@ -1,0 +1,61 @@
+"""examples/pipeline.sh end to end on the tiny synthetic subject, scored against its truth."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from conftest import REPO
+
+from soma_cli.formats.store import open_store
+
+
+def test_pipeline_on_tiny_subject(tiny_subject, tmp_path):
+    env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+    work = tmp_path / "work"
+    r = subprocess.run(["bash", str(REPO / "examples/pipeline.sh"), "tiny", str(work)], env=env,
+                       capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stderr[-3000:]
+    print(r.stdout)
+    assert "track median" in r.stdout and "LBS P90" in r.stdout
+
+    sys.path.insert(0, str(REPO / "examples"))
+    from score_capture import correctly_detected_views
+
+    meta = json.loads((tiny_subject / "subject.json").read_text())
+    truth = open_store(tiny_subject / "truth/truth.zarr", "truth")
+    offsets = truth.read("shot_offsets")
+    errors, reconstructed = [], []
+    for s, shot in enumerate(meta["shots"]):
+        true = truth.read("landmarks")[offsets[s]:offsets[s + 1]]
+        points = open_store(work / f"{shot['name']}.filtered.zarr", "tracks").read("points")
+        err = np.linalg.norm(points - true, axis=-1)
+        seen2 = correctly_detected_views(open_store(work / f"{shot['name']}.detections.zarr"),
+                                         truth.read("corners2d")[offsets[s]:offsets[s + 1]]) >= 2
+        errors.append(err[np.isfinite(err)])
+        reconstructed.append(np.isfinite(err[seen2]))
+        residuals = open_store(work / f"{shot['name']}.residuals.zarr", "residuals")
+        assert residuals.read("delta").shape == true.shape
+    e = np.concatenate(errors) * 1000
+    rec = np.concatenate(reconstructed).mean()
+    # the capture issue's targets (there on the demo subject; the tiny subject must meet them too)
+    assert np.median(e) <= 2.0 and np.percentile(e, 95) <= 6.0
+    assert (e > 20).mean() < 0.001
+    assert rec >= 0.95
+    # the template issue's target for automatic detection: p_bind against the true corners
+    canonical = open_store(work / "canonical.zarr", "canonical")
+    p_bind = canonical.read("p_bind")
+    bound = np.isfinite(p_bind).all(axis=1)
+    from soma_cli.formats.mesh import read_mesh
+
+    skin, faces = read_mesh(tiny_subject / "layers/skin_bind.obj")
+    face, bary = truth.read("corner_face"), truth.read("corner_bary")
+    true_bind = np.einsum("lkd,lk->ld", skin[faces[face]], bary)
+    bind_err = np.linalg.norm(p_bind[bound] - true_bind[bound], axis=1) * 1000
+    print(f"capture: median {np.median(e):.2f} mm, p95 {np.percentile(e, 95):.2f} mm, reconstructed {rec:.1%}; "
+          f"p_bind median {np.median(bind_err):.3f} mm, max {bind_err.max():.3f} mm, {bound.mean():.0%} bound")
+    assert np.median(bind_err) <= 0.5 and bind_err.max() <= 2.0
+    assert bound.mean() > 0.5
