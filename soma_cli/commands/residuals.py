@@ -1,0 +1,199 @@
+"""`soma residuals`: a shot's 3D tracks + the canonical store + its BVH motion -> residuals store (paper 3.4).
+
+The maths, the frame alignment and the resampling are in `soma_cli.body.residuals`; this module reads the
+stores and the BVH, checks that they belong together, and writes the residuals store one time chunk at a time.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from soma_cli.errors import InputError
+from soma_cli.runtime import log
+
+DEFAULT_BVH_UNITS = "cm"
+DEFAULT_SKELETON_TOLERANCE_M = 0.001
+
+
+def residuals(
+    tracks: Optional[Path] = typer.Argument(
+        None, metavar="TRACKS", show_default=False,
+        help="The shot's tracks store (soma triangulate / soma filter). Omitted: the last tracks manifest line on "
+             "stdin."),
+    bind: Optional[Path] = typer.Option(
+        None, "--bind", metavar="CANONICAL.zarr", show_default=False,
+        help="The canonical store of the subject (soma bind). Omitted: the last canonical manifest line on stdin."),
+    motion: Path = typer.Option(..., "--motion", metavar="SHOT.bvh", show_default=False,
+                                help="The shot's skeletal motion, on the bind skeleton."),
+    bvh_units: str = typer.Option(
+        DEFAULT_BVH_UNITS, "--bvh-units", metavar="UNIT",
+        help="What one unit of the motion BVH is: mm, cm, dm, m, in or metres per unit. The default, cm, is the "
+             "common mocap export; soma synth writes its shots in metres: pass --bvh-units m for them."),
+    offset: int = typer.Option(
+        0, "--offset", metavar="N",
+        help="The motion frame that goes with track frame 0 (motion frames; negative: the tracks start first)."),
+    skeleton_tolerance: float = typer.Option(
+        DEFAULT_SKELETON_TOLERANCE_M, "--skeleton-tolerance", metavar="M", min=0.0,
+        help="Largest difference (metres) allowed between a joint OFFSET of the motion and the bind skeleton's."),
+    shot: Optional[str] = typer.Option(
+        None, "--shot", metavar="NAME", show_default=False,
+        help="The shot's name in the store. Default: the tracks store's 'shot' attribute, else its file name up to "
+             "the first dot."),
+    chunk_frames: int = typer.Option(256, "--chunk-frames", metavar="N", min=1, help="Frames per time chunk (memory)."),
+    out: Optional[Path] = typer.Option(
+        None, "--out", "-o", metavar="OUT.zarr", show_default=False,
+        help="The residuals store to write. Default: the tracks store's name with .residuals.zarr "
+             "(shot.tracks.zarr -> shot.residuals.zarr)."),
+    force: bool = typer.Option(False, "--force", help="Replace the output if it exists."),
+) -> None:
+    """Canonical residuals of a shot: the tracked landmarks against the bind landmarks skinned by the shot's
+    skeletal motion (paper 3.4).
+
+    For each frame t and bound landmark k, p_bind is posed by linear blend skinning with its weights w_k,
+    p_k(theta_t) = sum_j w_kj (R_j p_k + t_j), where [R_j t_j] is joint j's world transform at frame t
+    relative to the bind pose; the residual is the world difference carried back to canonical space,
+    delta_kt = (sum_j w_kj R_j)^-1 (p*_kt - p_k(theta_t)). The store also holds the pose: the BVH's local
+    rotations in 6D (T, J, 6), the root translation (T, 3), the pose features (R_rest^T R - I of every joint
+    but the root, T x 9(J-1)), the relative joint transforms, and the visibility mask (a finite track, a
+    bound landmark and an invertible blended rotation); delta is NaN where the mask is False.
+
+    Frame alignment: track frame t goes with motion frame N + t * motion_fps / tracks_fps (N = --offset).
+    At equal rates that is frame N + t; at different rates the motion is resampled to the tracks' times
+    (local rotations by slerp between the two neighbouring frames, translations linearly). Only the frames
+    where both exist are written; attribute track_frames says which track frames they are.
+
+    The motion's skeleton must be the bind skeleton: the same joint names, parents and count, and OFFSETs
+    within --skeleton-tolerance (the root's on the axes it has position channels for excepted); posing uses
+    the bind skeleton's OFFSETs. Prints one manifest line (kind "residuals") with the number of frames, the
+    visible fraction and the median |delta| in millimetres.
+    """
+    import numpy as np
+
+    from soma_cli.body import residuals as core
+    from soma_cli.formats.bvh import Motion, bvh_units_to_metres, read_bvh
+    from soma_cli.formats.manifest import default_output, emit, input_path
+    from soma_cli.formats.store import create_store, open_store
+
+    source = input_path(tracks, "tracks", "tracks store")
+    canonical_path = input_path(bind, "canonical", "canonical store")
+    out = out or default_output(source, "residuals")
+    if out.exists() and not force:  # before the work; create_store checks again
+        raise InputError(f"{out}: output exists; pass --force to replace it, or choose another --out")
+    units_m = bvh_units_to_metres(bvh_units)
+    track_store = open_store(source, "tracks")
+    track_fps = _fps(track_store.attrs.get("fps"), source)
+    canonical = open_store(canonical_path, "canonical")
+    p_bind = canonical.read("p_bind").astype(np.float64)
+    marker_weights = canonical.read("marker_weights").astype(np.float64)
+    parents = canonical.read("joint_parents").astype(np.int64)
+    bind_offsets = canonical.read("joint_offsets").astype(np.float64)
+    bind_world = canonical.read("bind_transforms").astype(np.float64)
+    joint_names = list(canonical.attrs["joint_names"])
+    if len(joint_names) != len(parents):
+        raise InputError(f"{canonical_path}: {len(joint_names)} joint names for {len(parents)} joints; rerun soma bind")
+    n_track_frames, n_landmarks = track_store["points"].shape[:2]
+    if n_landmarks != len(p_bind):
+        raise InputError(f"{source}: {n_landmarks} landmarks, but the canonical store {canonical_path} binds "
+                         f"{len(p_bind)} ({len(p_bind) // 4} markers); give the tracks and template of one suit")
+
+    shot_motion = read_bvh(motion)
+    raw_offsets = shot_motion.skeleton.offsets
+    shot_motion = shot_motion.scaled(units_m)
+    skeleton = shot_motion.skeleton
+    root_axes = [k for k, axis in enumerate("XYZ") if f"{axis}position" in skeleton.channels[0]]
+    problem = core.skeleton_mismatch(skeleton.names, skeleton.parents, skeleton.offsets, joint_names, parents,
+                                     bind_offsets, skeleton_tolerance, root_axes)
+    if problem is not None:
+        raise InputError(f"{motion}: not the bind skeleton of {canonical_path}: {problem}"
+                         + _units_hint(skeleton, raw_offsets, joint_names, parents, bind_offsets, skeleton_tolerance,
+                                       root_axes, bvh_units))
+
+    alignment = core.align_frames(n_track_frames, track_fps, shot_motion.n_frames, shot_motion.fps, offset)
+    if alignment.n_frames == 0:
+        raise InputError(f"{motion}: its {shot_motion.n_frames} frames at {shot_motion.fps:.6g} Hz with --offset "
+                         f"{offset} do not overlap the {n_track_frames} track frames at {track_fps:.6g} Hz of {source}")
+    if alignment.n_frames < n_track_frames:
+        log.info(f"{source}: track frames {alignment.track_start}..{alignment.track_stop - 1} of "
+                 f"{n_track_frames} have a motion pose; only they are written")
+    if alignment.resampled:
+        log.info(f"{motion}: resampled from {shot_motion.fps:.6g} Hz to the tracks' {track_fps:.6g} Hz")
+
+    rest_rotations = core.rest_local_rotations(parents, bind_world)
+    shot_name = shot or _shot_name(track_store, source)
+    n_frames, n_joints = alignment.n_frames, len(parents)
+    attrs = {"fps": track_fps, "shot": shot_name, "joint_names": joint_names,
+             "track_frames": [alignment.track_start, alignment.track_stop], "motion": str(motion),
+             "motion_fps": shot_motion.fps, "motion_offset": int(offset), "resampled": bool(alignment.resampled),
+             "bvh_units_m": units_m, "n_landmarks": int(n_landmarks)}
+    histogram = np.zeros(core.HISTOGRAM_BINS, dtype=np.int64)
+    visible = 0
+    with create_store(out, "residuals", force=force, inputs=[source, canonical_path, motion], attrs=attrs) as writer:
+        step = min(chunk_frames, n_frames)
+        arrays = {
+            "pose6d": writer.create_array("pose6d", (n_frames, n_joints, 6), chunks=(step, n_joints, 6)),
+            "root_translation": writer.create_array("root_translation", (n_frames, 3), chunks=(step, 3)),
+            "features": writer.create_array("features", (n_frames, 9 * (n_joints - 1)),
+                                            chunks=(step, max(9 * (n_joints - 1), 1))),
+            "transforms": writer.create_array("transforms", (n_frames, n_joints, 4, 4), chunks=(step, n_joints, 4, 4)),
+            "delta": writer.create_array("delta", (n_frames, n_landmarks, 3), chunks=(step, n_landmarks, 3)),
+            "mask": writer.create_array("mask", (n_frames, n_landmarks), chunks=(step, n_landmarks), fill_value=False),
+        }
+        with log.progress("residuals", total=n_frames, unit="frames") as advance:
+            for start in range(0, n_frames, step):
+                stop = min(start + step, n_frames)
+                positions = alignment.motion_positions[start:stop]
+                first = int(math.floor(positions[0]))
+                last = min(int(math.ceil(positions[-1])) + 1, shot_motion.n_frames)
+                window = Motion(skeleton, shot_motion.frame_time, shot_motion.values[first:last])
+                rotations, translations = core.sample_motion(window.local_rotations(), window.local_translations(),
+                                                             positions - first)
+                translations = core.bind_local_translations(translations, skeleton.offsets, bind_offsets, root_axes)
+                observed = track_store["points"][alignment.track_start + start:alignment.track_start + stop]
+                chunk = core.shot_residuals(observed, rotations, translations, parents, bind_world, rest_rotations,
+                                            p_bind, marker_weights)
+                for name, array in arrays.items():
+                    array[start:stop] = getattr(chunk, name).astype(array.dtype)
+                histogram += core.residual_histogram(chunk.delta, chunk.mask)
+                visible += int(chunk.mask.sum())
+                advance(stop - start)
+        visible_fraction = visible / float(n_frames * n_landmarks) if n_landmarks else 0.0
+        median_mm = core.histogram_median(histogram)
+        writer.attrs.update({"visible_fraction": visible_fraction,
+                             "median_delta_mm": None if math.isnan(median_mm) else median_mm})
+    if visible == 0:
+        log.warn(f"{out}: no landmark is visible in any frame (no track of a bound landmark)")
+    emit("residuals", out, frames=int(n_frames), landmarks=int(n_landmarks), shot=shot_name,
+         track_frames=[alignment.track_start, alignment.track_stop], resampled=bool(alignment.resampled),
+         visible_fraction=round(visible_fraction, 6),
+         median_delta_mm=None if math.isnan(median_mm) else round(median_mm, 3))
+
+
+def _fps(value, source: Path) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise InputError(f"{source}: attribute fps is {value!r}; expected the frame rate in Hz (a positive number)")
+    return float(value)
+
+
+def _shot_name(store, source: Path) -> str:
+    name = store.attrs.get("shot")
+    if isinstance(name, str) and name:
+        return name
+    return Path(str(source).rstrip("/")).name.split(".")[0] or "shot"
+
+
+def _units_hint(skeleton, raw_offsets, joint_names, parents, bind_offsets, tolerance, root_axes, given) -> str:
+    """' (with --bvh-units U the OFFSETs match)' when another unit would make the skeletons agree."""
+    from soma_cli.body.residuals import skeleton_mismatch
+    from soma_cli.formats.bvh import UNITS_IN_METRES
+
+    for unit, metres in UNITS_IN_METRES.items():
+        if unit == given:
+            continue
+        if skeleton_mismatch(skeleton.names, skeleton.parents, raw_offsets * metres, joint_names, parents,
+                             bind_offsets, tolerance, root_axes) is None:
+            return f" (read with --bvh-units {unit} the skeletons match)"
+    return ""
