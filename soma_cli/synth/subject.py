@@ -71,7 +71,7 @@ def presets() -> dict[str, Preset]:
     return {
         "tiny": Preset("tiny", 2500, 120, 0.03, 2048, "tiny", 1280, 720,
                        ("bicep_curls_1", "bicep_curls_2"), 5.0),
-        "demo": Preset("demo", 6000, 200, 0.035, 4096, "demo", 1280, 720, demo_shots, 6.5),
+        "demo": Preset("demo", 6000, 110, 0.035, 4096, "demo", 1280, 720, demo_shots, 6.5),
         "studio": Preset("studio", None, 2310, 0.0085, 8192, "studio", 1280, 720, _all_shots(), 6.5,
                          render=False),
     }
