@@ -1,0 +1,326 @@
+"""The model folder and training checkpoints: JSON + safetensors only, so loading never unpickles.
+
+Model folder (what `train` writes and `infer` / `eval` read):
+    config.json           ModelConfig: architecture, sizes, loss weights, skeleton joint names,
+                          canonical-store digest, training record
+    weights.safetensors   the SomaModel state dict (parameters and BatchNorm buffers)
+
+Training checkpoint (one folder per completed epoch, see training.py):
+    weights.safetensors   the model state dict
+    optimizer.safetensors every tensor of the Adam state, keys "state.<param index>.<name>"
+    optimizer.json        the rest of the optimizer state dict (param groups, non-tensor entries)
+    state.json            completed epochs, loss history, hyper-parameters, the ModelConfig
+
+A pickle anywhere (weights.pt, a renamed pickle, a wrong-shaped tensor) is refused with InputError before
+anything is built from it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from soma_cli.errors import InputError
+
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "weights.safetensors"
+OPTIMIZER_TENSORS_FILE = "optimizer.safetensors"
+OPTIMIZER_JSON_FILE = "optimizer.json"
+STATE_FILE = "state.json"
+MODEL_FORMAT = "soma-model"
+MODEL_FORMAT_VERSION = 1
+PICKLE_SUFFIXES = (".pt", ".pth", ".pkl", ".pickle", ".bin", ".ckpt")
+
+
+def _default_loss_weights() -> dict[str, float]:
+    from soma_cli.model.losses import LossWeights
+
+    return LossWeights().to_dict()
+
+
+@dataclass
+class ModelConfig:
+    """Everything needed to rebuild a SomaModel and to check it against its template and skeleton.
+
+    n_features must be 9 (len(joint_names) - 1); canonical_digest is `canonical_digest` of the canonical
+    arrays it was trained on; loss_weights are LossWeights.to_dict() after any ablation; `training`
+    records hyper-parameters and results (not read back by the model)."""
+
+    architecture: str
+    n_features: int
+    n_vertices: int
+    joint_names: list[str]
+    canonical_digest: str
+    loss_weights: dict[str, float] = field(default_factory=lambda: _default_loss_weights())
+    ablation: str = "none"
+    widths: list[int] = field(default_factory=lambda: [512, 1024, 1024])
+    dropout: float = 0.1
+    training: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"format": MODEL_FORMAT, "format_version": MODEL_FORMAT_VERSION, **asdict(self)}
+
+    @classmethod
+    def from_dict(cls, data, source: str = "config") -> "ModelConfig":
+        """Validate a parsed config.json; raises InputError naming `source`."""
+        from soma_cli.model.losses import ABLATIONS, LossWeights
+        from soma_cli.model.networks import ARCHITECTURES
+
+        if not isinstance(data, dict) or data.get("format") != MODEL_FORMAT:
+            raise InputError(f"{source}: not a soma model config (no \"format\": \"{MODEL_FORMAT}\")")
+        if data.get("format_version") != MODEL_FORMAT_VERSION:
+            raise InputError(f"{source}: model format version {data.get('format_version')!r}, this soma reads "
+                             f"{MODEL_FORMAT_VERSION}; retrain the model with this version")
+        body = {k: v for k, v in data.items() if k not in ("format", "format_version")}
+        known = set(cls.__dataclass_fields__)
+        missing = sorted(k for k in ("architecture", "n_features", "n_vertices", "joint_names", "canonical_digest")
+                         if k not in body)
+        if missing:
+            raise InputError(f"{source}: model config lacks {', '.join(missing)}")
+        unknown = sorted(set(body) - known)
+        if unknown:
+            raise InputError(f"{source}: unknown model config field(s) {', '.join(unknown)}")
+        config = cls(**body)
+        problems = []
+        if config.architecture not in ARCHITECTURES:
+            problems.append(f"architecture {config.architecture!r} is not one of {', '.join(ARCHITECTURES)}")
+        if not (isinstance(config.joint_names, list) and all(isinstance(n, str) for n in config.joint_names)
+                and len(config.joint_names) >= 2):
+            problems.append("joint_names must be a list of at least 2 names")
+        elif config.n_features != 9 * (len(config.joint_names) - 1):
+            problems.append(f"n_features {config.n_features} != 9 x ({len(config.joint_names)} joints - 1)")
+        if not isinstance(config.n_vertices, int) or isinstance(config.n_vertices, bool) or config.n_vertices < 3:
+            problems.append(f"n_vertices must be an integer >= 3, got {config.n_vertices!r}")
+        if not (isinstance(config.widths, list) and len(config.widths) == 3
+                and all(isinstance(w, int) and w > 0 for w in config.widths)):
+            problems.append(f"widths must be 3 positive integers, got {config.widths!r}")
+        if not isinstance(config.dropout, (int, float)) or not 0 <= config.dropout < 1:
+            problems.append(f"dropout must be in [0, 1), got {config.dropout!r}")
+        if config.ablation not in ABLATIONS:
+            problems.append(f"ablation {config.ablation!r} is not one of {', '.join(ABLATIONS)}")
+        if not isinstance(config.canonical_digest, str) or len(config.canonical_digest) != 64:
+            problems.append("canonical_digest must be a sha256 hex digest")
+        if not isinstance(config.loss_weights, dict):
+            problems.append("loss_weights must be an object of name: weight")
+        else:
+            try:
+                LossWeights.from_dict(config.loss_weights)
+            except ValueError as err:
+                problems.append(str(err))
+        if problems:
+            raise InputError(f"{source}: {problems[0]}")
+        return config
+
+
+def canonical_digest(arrays: dict) -> str:
+    """sha256 hex digest of canonical-store arrays: name -> array-like, hashed in name order as
+    (name, dtype, shape, bytes). Arrays named in the canonical schema are cast to its dtype first, so a
+    template read as float64 hashes like the float32 store it came from."""
+    from soma_cli.formats.store import SCHEMAS
+
+    specs = SCHEMAS["canonical"].arrays
+    digest = hashlib.sha256()
+    for name in sorted(arrays):
+        value = np.asarray(arrays[name])
+        if name in specs:
+            value = value.astype(specs[name].dtype, copy=False)
+        value = np.ascontiguousarray(value)
+        digest.update(f"{name}|{value.dtype.str}|{value.shape}|".encode())
+        digest.update(value.tobytes())
+    return digest.hexdigest()
+
+
+def check_canonical(config: ModelConfig, arrays: dict, source: str = "canonical store") -> None:
+    """Raise InputError unless `arrays` are the template the model was trained on."""
+    found = canonical_digest(arrays)
+    if found != config.canonical_digest:
+        raise InputError(f"{source}: this canonical template (digest {found[:12]}) is not the one the model was "
+                         f"trained on ({config.canonical_digest[:12]}); use that template or retrain the model")
+
+
+def build_model(config: ModelConfig, seed: int | None = None):
+    """A fresh SomaModel for `config`; with `seed`, its initial weights depend only on the seed."""
+    import torch
+
+    from soma_cli.model.networks import SomaModel
+
+    if seed is not None:
+        torch.manual_seed(int(seed))
+    return SomaModel(config.n_features, config.n_vertices, config.architecture, tuple(config.widths),
+                     float(config.dropout))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# small file helpers (atomic replace, JSON, safetensors)
+
+
+def _write_atomic(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _write_json(path: Path, data) -> None:
+    _write_atomic(path, lambda p: p.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n"))
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: missing") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise InputError(f"{path}: cannot read: {err}") from None
+    except json.JSONDecodeError as err:
+        raise InputError(f"{path}:{err.lineno}: not valid JSON: {err.msg}") from None
+
+
+def _save_tensors(path: Path, tensors: dict) -> None:
+    from safetensors.torch import save_file
+
+    clean = {k: v.detach().to("cpu").contiguous().clone() for k, v in tensors.items()}
+    _write_atomic(path, lambda p: save_file(clean, str(p)))
+
+
+def _load_tensors(path: Path) -> dict:
+    """safetensors file -> {name: cpu tensor}; anything else (a pickle, a truncated file) -> InputError."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    if not path.is_file():
+        folder = path.parent
+        pickles = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in PICKLE_SUFFIXES) \
+            if folder.is_dir() else []
+        hint = (f"; {folder} holds {', '.join(pickles)}, a pickle-based format that soma never loads "
+                "(it can run code)") if pickles else ""
+        raise InputError(f"{path}: missing{hint}")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as err:
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise InputError(f"{path}: not a readable safetensors file ({first}); soma loads weights only from "
+                         "safetensors and never unpickles") from None
+
+
+def _load_state_dict(module, tensors: dict, path: Path) -> None:
+    """Load `tensors` into `module` after checking names, shapes and dtypes exactly (InputError otherwise)."""
+    expected = module.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    extra = sorted(set(tensors) - set(expected))
+    if missing or extra:
+        what = f"lacks {missing[0]}" if missing else f"has unexpected tensor {extra[0]}"
+        raise InputError(f"{path}: {what} ({len(missing)} missing, {len(extra)} unexpected); the weights do not "
+                         "belong to this model config")
+    for name, want in expected.items():
+        got = tensors[name]
+        if tuple(got.shape) != tuple(want.shape) or got.dtype != want.dtype:
+            raise InputError(f"{path}: tensor {name} is {tuple(got.shape)} {got.dtype}, the config needs "
+                             f"{tuple(want.shape)} {want.dtype}")
+    module.load_state_dict(tensors, strict=True)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the model folder
+
+
+def save_model(directory, model, config: ModelConfig) -> Path:
+    """Write config.json and weights.safetensors into `directory` (created if needed); returns it."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    _save_tensors(directory / WEIGHTS_FILE, model.state_dict())
+    _write_json(directory / CONFIG_FILE, config.to_dict())
+    return directory
+
+
+def load_config(directory) -> ModelConfig:
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise InputError(f"{directory}: no such model folder")
+    path = directory / CONFIG_FILE
+    return ModelConfig.from_dict(_read_json(path), str(path))
+
+
+def load_model(directory, device="cpu"):
+    """Read a model folder -> (SomaModel in eval mode on `device`, ModelConfig). Raises InputError on any
+    problem: missing or invalid config, weights that are not safetensors, or tensors that do not fit."""
+    directory = Path(directory)
+    config = load_config(directory)
+    path = directory / WEIGHTS_FILE
+    tensors = _load_tensors(path)
+    model = build_model(config)
+    _load_state_dict(model, tensors, path)
+    return model.to(device).eval(), config
+
+
+# ---------------------------------------------------------------------------------------------------------
+# training checkpoints
+
+
+def save_training_checkpoint(directory, model, optimizer, state: dict) -> Path:
+    """Write a checkpoint folder (model, Adam state flattened to safetensors + JSON, `state` JSON)."""
+    import torch
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    optimizer_state = optimizer.state_dict()
+    tensors, other = {}, {}
+    for index, entries in optimizer_state["state"].items():
+        for key, value in entries.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"state.{index}.{key}"] = value
+            else:
+                other.setdefault(str(index), {})[key] = value
+    _save_tensors(directory / WEIGHTS_FILE, model.state_dict())
+    _save_tensors(directory / OPTIMIZER_TENSORS_FILE, tensors)
+    _write_json(directory / OPTIMIZER_JSON_FILE, {"param_groups": optimizer_state["param_groups"],
+                                                  "state_values": other})
+    _write_json(directory / STATE_FILE, state)  # last: its presence marks the checkpoint complete
+    return directory
+
+
+def read_training_state(directory) -> dict:
+    """The state.json of a checkpoint folder (epoch, history, hyper-parameters, config)."""
+    state = _read_json(Path(directory) / STATE_FILE)
+    if not isinstance(state, dict) or not isinstance(state.get("epoch"), int) or \
+            not isinstance(state.get("history"), list):
+        raise InputError(f"{Path(directory) / STATE_FILE}: not a soma training state (needs epoch and history)")
+    return state
+
+
+def load_training_checkpoint(directory, model, optimizer) -> dict:
+    """Restore model and optimizer from a checkpoint folder in place; returns its state.json contents."""
+    directory = Path(directory)
+    state = read_training_state(directory)
+    _load_state_dict(model, _load_tensors(directory / WEIGHTS_FILE), directory / WEIGHTS_FILE)
+    tensors = _load_tensors(directory / OPTIMIZER_TENSORS_FILE)
+    meta = _read_json(directory / OPTIMIZER_JSON_FILE)
+    path = directory / OPTIMIZER_TENSORS_FILE
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    entries: dict[int, dict] = {}
+    for name, value in tensors.items():
+        parts = name.split(".")
+        if len(parts) != 3 or parts[0] != "state" or not parts[1].isdigit() or int(parts[1]) >= len(params):
+            raise InputError(f"{path}: unexpected tensor {name}")
+        index, key = int(parts[1]), parts[2]
+        if key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq") and tuple(value.shape) != tuple(params[index].shape):
+            raise InputError(f"{path}: {name} is {tuple(value.shape)}, parameter {index} is "
+                             f"{tuple(params[index].shape)}")
+        entries.setdefault(index, {})[key] = value
+    for index, values in (meta.get("state_values") or {}).items():
+        entries.setdefault(int(index), {}).update(values)
+    groups = meta.get("param_groups")
+    if not isinstance(groups, list) or len(groups) != len(optimizer.param_groups):
+        raise InputError(f"{directory / OPTIMIZER_JSON_FILE}: param groups do not match the optimizer")
+    for group in groups:
+        if "betas" in group:
+            group["betas"] = tuple(group["betas"])
+    try:
+        optimizer.load_state_dict({"state": entries, "param_groups": groups})
+    except (ValueError, KeyError, TypeError) as err:
+        raise InputError(f"{directory}: optimizer state does not fit: {err}") from None
+    return state
