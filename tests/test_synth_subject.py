@@ -176,3 +176,28 @@ def test_bad_preset_and_existing_folder(tmp_path):
     (tmp_path / "full" / "f").write_text("x")
     r = run_soma("synth", tmp_path / "full", "--preset", "tiny")
     assert r.returncode == 2 and "--force" in r.stderr
+
+
+def test_no_render_writes_detections_from_the_truth(tmp_path):
+    """--no-render: a detections store per shot from the documented model, which triangulates to the truth."""
+    out = tmp_path / "nr"
+    r = run_soma("synth", out, "--preset", "tiny", "--no-render", "--seed", "1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    meta = json.loads((out / "subject.json").read_text())
+    assert not any(any((out / s["videos"]).glob("*.avi")) for s in meta["shots"])
+    shot = meta["shots"][0]
+    det = open_store(out / "shots" / shot["name"] / "detections.zarr", "detections")
+    marker_id, marker = det.read("marker_id"), det.read("marker")
+    suit_ids = np.array([m["id"] for m in det.attrs["suit"]["markers"]])
+    wrong = (marker < 0) | (suit_ids[np.clip(marker, 0, None)] != marker_id)
+    print(f"{len(marker)} detections, {wrong.mean():.2%} with a wrong id")
+    assert len(marker) > 500 and 0.002 < wrong.mean() < 0.04
+    tracks = tmp_path / "nr.tracks.zarr"
+    r = run_soma("triangulate", out / "shots" / shot["name"] / "detections.zarr", "-o", tracks)
+    assert r.returncode == 0, r.stderr[-2000:]
+    truth = open_store(out / "truth/truth.zarr", "truth")
+    true = truth.read("landmarks")[: shot["frames"]]
+    err = np.linalg.norm(open_store(tracks).read("points") - true, axis=-1)
+    e = err[np.isfinite(err)] * 1000
+    print(f"no-render tracks: {e.size} points, median {np.median(e):.2f} mm, max {e.max():.1f} mm")
+    assert e.size > 1000 and np.median(e) < 1.0 and (e > 20).mean() < 0.001

@@ -19,7 +19,9 @@ render) and writes the subject folder described in soma-formats(5) ("Subject fol
    and the ray from the camera centre reaches it before any other part of the posed skin (open3d ray casts,
    1 mm tolerance).
 8. Rendering (unless --no-render): every (shot, camera) in a spawn-context process pool: textured, shaded
-   render of the posed skin, blur and sensor noise (synth.render.degrade), one video per camera.
+   render of the posed skin, blur and sensor noise (synth.render.degrade), one video per camera. With
+   --no-render each shot gets a detections store made from the truth instead (synth.detection_model),
+   shots/NAME/detections.zarr, which soma triangulate reads like the output of soma detect.
 9. Truth store and subject.json.
 """
 
@@ -292,6 +294,9 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
                            ("pose6d", matrix_to_rot6d(true.local_rotations)), ("root", true.root_translation),
                            ("d_musc", truth.d_musc), ("d_skin", truth.d_skin), ("d_muscles", truth.d_muscles)):
             arrays[key].append(np.asarray(value, dtype=np.float32 if key != "visible" else bool))
+        if not render:
+            write_truth_detections(shot_dir / "detections.zarr", corners2d, side, angle, suit, rig,
+                                   seed=(seed * 1000 + k) * 100, inputs=[out / "cameras.json"])
         if render:
             for c, camera in enumerate(rig):
                 render_tasks.append((shot_dir / "videos" / f"{camera.name}{preset.video_ext}",
@@ -349,6 +354,45 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
     }
     write_subject_json(out, meta)
     return meta
+
+
+def write_truth_detections(path: Path, corners2d, side, angle, suit, rig, *, seed: int, inputs) -> None:
+    """A detections store (the layout soma detect writes) from the truth's corners (synth.detection_model)."""
+    from soma_cli.capture.detection import frame_offsets, id_to_marker_table, row_order
+    from soma_cli.formats.cameras import cameras_to_json_dict
+    from soma_cli.formats.store import create_store
+    from soma_cli.formats.suit import DICTIONARY_SIZES
+    from soma_cli.synth.detection_model import (CORNER_NOISE_PX, MISS_RATE, WRONG_ID_RATE,
+                                                detections_from_truth)
+
+    n_ids = DICTIONARY_SIZES[suit.dictionary]
+    camera, frame, ids, corners, quality = detections_from_truth(corners2d, side, angle, suit.ids, n_ids=n_ids,
+                                                                 seed=seed)
+    marker = id_to_marker_table(n_ids, suit.ids)[ids]
+    filled = np.zeros(len(frame), dtype=bool)
+    order = row_order(camera, frame, filled, ids, corners)
+    T, C = corners2d.shape[:2]
+    M = len(suit.ids)
+    attrs = {
+        "cameras": rig.names, "image_sizes": rig.sizes.tolist(), "fps": float(rig[0].fps or 25.0), "n_frames": T,
+        "dictionary": suit.dictionary, "calibration": cameras_to_json_dict(rig), "n_markers": M,
+        "n_landmarks": 4 * M, "max_gap": 0, "frame_counts": [T] * C, "corrupt_frames": [0] * C,
+        "suit": {"format": "soma-suit", "version": 1, "dictionary": suit.dictionary,
+                 "marker_size_m": float(suit.marker_size_m), "quiet_zone_cells": int(suit.quiet_zone_cells),
+                 "markers": [{"id": int(i), "instance": int(n)} for i, n in zip(suit.ids, suit.instances)]},
+        "detector": {"model": "synth.detection_model", "miss_rate": MISS_RATE, "corner_noise_px": CORNER_NOISE_PX,
+                     "wrong_id_rate": WRONG_ID_RATE},
+    }
+    with create_store(path, "detections", force=True, inputs=inputs, attrs=attrs) as w:
+        chunk = (max(1, min(len(order), 65536)),)
+        w.write("camera", camera[order], chunks=chunk)
+        w.write("frame", frame[order], chunks=chunk)
+        w.write("marker", marker[order], chunks=chunk)
+        w.write("marker_id", ids[order], chunks=chunk)
+        w.write("corners", corners[order], chunks=chunk + (4, 2))
+        w.write("quality", quality[order], chunks=chunk + (4,))
+        w.write("filled", filled, chunks=chunk)
+        w.write("offsets", frame_offsets(camera[order], frame[order], C, T), chunks=(1, T + 1))
 
 
 def _marker_muscles(body, layers, muscles, corner_face, corner_bary, faces) -> np.ndarray:
