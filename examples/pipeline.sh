@@ -22,7 +22,7 @@ soma bind "$SUBJECT" --annotation "$WORK/annotation.json" -o "$WORK/canonical.za
 shots=$(python -c 'import json, sys; print(" ".join(s["name"] for s in json.load(open(sys.argv[1]))["shots"]))' \
     "$SUBJECT/subject.json")
 for shot in $shots; do
-    soma detect "$SUBJECT/shots/$shot/videos" --suit "$SUBJECT/suit/suit.json" --threshold-windows 7,15 \
+    soma detect "$SUBJECT/shots/$shot/videos" --suit "$SUBJECT/suit/suit.json" --threshold-windows 3,13,23 \
             -o "$WORK/$shot.detections.zarr" --force \
         | soma triangulate -o "$WORK/$shot.tracks.zarr" --force \
         | soma filter -o "$WORK/$shot.filtered.zarr" --force \

@@ -89,82 +89,28 @@ def test_truth_store_numbers(tiny_subject):
 
 
 def test_rendered_markers_are_detectable(tiny_subject):
-    """The Done-when of the synth issue: ArUco on the rendered videos finds >= 85% of the markers the truth
-    says are visible with a black side >= 20 px seen at <= 45 deg, with <= 2% wrong ids."""
-    import cv2
+    """The Done-when of the synth issue: OpenCV's ArUco detector (with soma detect's parameters) on the
+    rendered videos finds >= 85% of the markers the truth says are visible with a black side >= 20 px seen at
+    <= 45 deg, with <= 2% wrong ids."""
+    from soma_cli.capture.detection import DetectorSettings, MarkerDetector
+    from soma_cli.evaluation.synthetic import detection_rates
 
-    from soma_cli.formats.suit import load_suit
-    from soma_cli.formats.video import open_video
-
-    truth = open_store(tiny_subject / "truth/truth.zarr", "truth")
-    meta = json.loads((tiny_subject / "subject.json").read_text())
-    suit = load_suit(tiny_subject / "suit/suit.json")
-    side, angle = truth.read("marker_side_px"), truth.read("marker_angle_deg")
-    from soma_cli.capture.camera_model import project
-    from soma_cli.formats.cameras import load_cameras
-
-    rig = load_cameras(tiny_subject / "cameras.json")
-    landmarks = truth.read("landmarks")
-    cameras = truth.attrs["cameras"]
-    params = cv2.aruco.DetectorParameters()
-    params.minMarkerPerimeterRate = 0.02        # markers of ~20 px in a 1280 px frame
-    params.perspectiveRemovePixelPerCell = 8     # reads 3-px cells that the default of 4 misreads
-    params.maxErroneousBitsInBorderRate = 0.1    # a stricter black border keeps misreads rare (no error correction)
-    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_1000), params)
-    shot = meta["shots"][0]
-    found = expected = wrong = total = 0
-    for c, cam in enumerate(cameras):
-        video = open_video(tiny_subject / shot["videos"] / f"{cam}.avi")
-        for t, image in video:
-            if t % 10:
-                continue
-            corners, ids, _ = detector.detectMarkers(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
-            ids = [] if ids is None else ids.ravel().tolist()
-            easy = np.flatnonzero((side[t, c] >= 20) & (angle[t, c] <= 45))
-            # a read is right when a marker with that id projects (visible or not) within 5 px of it
-            cam_ = rig[c]
-            true_c = project(landmarks[t], cam_.K[None], cam_.dist[None], cam_.R[None], cam_.t[None])[0].reshape(-1, 4, 2)
-            for k, i in enumerate(ids):
-                total += 1
-                centre = np.asarray(corners[k]).reshape(4, 2).mean(0)
-                same = np.flatnonzero(suit.ids == i)
-                d = np.linalg.norm(true_c[same].mean(axis=1) - centre, axis=1) if len(same) else np.array([np.inf])
-                wrong += int(not np.nanmin(np.where(np.isnan(d), np.inf, d)) < 5)
-            for m in easy:
-                expected += 1
-                found += int(suit.ids[m]) in ids
-    print(f"detected {found}/{expected} = {found / expected:.1%} of easy markers; wrong ids {wrong}/{total}")
-    assert expected > 50
-    assert found / expected >= 0.85
-    assert wrong / total <= 0.02
+    # the threshold windows pipeline.sh passes (--threshold-windows 3,13,23): small, blurred markers
+    detector = MarkerDetector(DetectorSettings(threshold_windows=(3, 13, 23)))
+    rates = detection_rates(tiny_subject, shots=["bicep_curls_1"], every=10, detector=detector)
+    print(f"detected {rates.easy_found}/{rates.easy} = {rates.recall:.1%} of easy markers; "
+          f"wrong ids {rates.wrong_reads}/{rates.reads} = {rates.wrong_rate:.2%}")
+    assert rates.easy > 50
+    assert rates.recall >= 0.85
+    assert rates.wrong_rate <= 0.02
 
 
 def test_lbs_difficulty_is_realistic(tiny_subject):
     """LBS of the bind markers driven by the shot's motion.bvh, scored against the true marker positions
-    (the realism criterion; on tiny the numbers are printed, the demo benchmark checks the range)."""
-    from soma_cli.body.lbs import linear_blend_skinning, relative_transforms
-    from soma_cli.formats.bvh import read_bvh
-    from soma_cli.formats.mesh import read_mesh
-    from soma_cli.formats.subject import load_skin_weights
-    from soma_cli.synth.subject import landmark_points
+    (the realism criterion; on tiny the numbers are printed, benchmarks/synth_demo.py checks the demo)."""
+    from soma_cli.evaluation.synthetic import lbs_marker_errors
 
-    truth = open_store(tiny_subject / "truth/truth.zarr", "truth")
-    meta = json.loads((tiny_subject / "subject.json").read_text())
-    skin, faces = read_mesh(tiny_subject / "layers/skin_bind.obj")
-    weights, _ = load_skin_weights(tiny_subject / "layers/skin_weights.json", truth.attrs["joint_names"])
-    face, bary = truth.read("corner_face"), truth.read("corner_bary")
-    p_bind = landmark_points(skin, faces, face.reshape(-1, 4), bary.reshape(-1, 4, 3))
-    tri = faces[face]
-    w = np.einsum("lk,lkj->lj", bary, weights[tri])
-    rest = read_bvh(tiny_subject / "layers/skeleton.bvh").world_transforms()[0]
-    offsets = truth.read("shot_offsets")
-    errors = []
-    for s, shot in enumerate(meta["shots"]):
-        motion = read_bvh(tiny_subject / shot["motion"])
-        pred = linear_blend_skinning(p_bind, w, relative_transforms(motion.world_transforms(), rest))
-        true = truth.read("landmarks")[offsets[s]:offsets[s + 1]]
-        errors.append(np.linalg.norm(pred - true, axis=-1).ravel())
-    e = np.concatenate(errors) * 1000
+    e = lbs_marker_errors(tiny_subject) * 1000
     print(f"LBS vs truth: mean {e.mean():.1f} mm, median {np.median(e):.1f} mm, P90 {np.percentile(e, 90):.1f} mm")
     assert 3 < e.mean() < 40
 
