@@ -1,6 +1,5 @@
 """The CLI frame: help, version, global options, exit codes, no heavy imports for --help."""
 
-import json
 import subprocess
 import sys
 

@@ -1,19 +1,17 @@
 """zarr stores: schemas, validation, atomic writes, locks, resume, `soma info`, the pipe protocol."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
 import textwrap
-import time
 
 import numpy as np
 import pytest
 from conftest import run_soma
 
 from soma_cli.errors import InputError
-from soma_cli.formats.manifest import default_output, input_path, read_stdin_manifests
+from soma_cli.formats.manifest import default_output, read_stdin_manifests
 from soma_cli.formats.store import SCHEMAS, create_store, open_store, partial_path
 
 

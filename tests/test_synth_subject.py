@@ -3,7 +3,6 @@
 import json
 
 import numpy as np
-import pytest
 
 from conftest import run_soma
 
@@ -80,7 +79,8 @@ def test_truth_store_numbers(tiny_subject):
     straddles = truth.read("straddles_seam")
     print(f"seam-straddling markers: {straddles.mean():.0%}")
     assert 0.05 < straddles.mean() < 0.6
-    d_musc, d_skin = truth.read("d_musc"), truth.read("d_skin")
+    d_skin = truth.read("d_skin")
+    assert truth.read("d_musc").shape == d_skin.shape
     peak = np.linalg.norm(d_skin, axis=-1).max() * 1000
     print(f"peak true skin displacement {peak:.1f} mm")
     assert 3 < peak < 60

@@ -9,7 +9,6 @@ from typing import Optional
 import typer
 
 from soma_cli.errors import InputError
-from soma_cli.runtime import log
 
 
 def info(

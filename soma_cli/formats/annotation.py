@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +19,7 @@ import numpy as np
 
 from soma_cli.anatomy.atlas import DEFAULT_DICTIONARY, DICTIONARY_SIZES, AtlasMarkers, marker_label
 from soma_cli.errors import InputError
+from soma_cli.formats.atomic import write_text_atomic
 
 FORMAT_NAME = "soma-annotation"
 FORMAT_VERSION = 1
@@ -158,17 +157,7 @@ def save_annotation(path: str | Path, annotation: Annotation) -> None:
     document = annotation_to_json_dict(annotation)
     annotation_from_json_dict(document, str(path))
     text = _json_text(document)
-    temporary = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
-    try:
-        with open(temporary, "x", encoding="utf-8") as stream:
-            stream.write(text)
-        os.replace(temporary, path)
-    except OSError as error:
-        temporary.unlink(missing_ok=True)
-        raise InputError(f"{path}: cannot write: {error.strerror or error}") from None
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, text)
 
 
 def annotation_to_json_dict(annotation: Annotation) -> dict:

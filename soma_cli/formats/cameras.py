@@ -14,10 +14,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import tomllib
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +23,7 @@ import numpy as np
 from soma_cli.body.rotations import axis_angle_to_matrix
 from soma_cli.capture.camera_model import Camera, CameraRig
 from soma_cli.errors import InputError
+from soma_cli.formats.atomic import write_text_atomic
 
 FORMAT_NAME = "soma-cameras"
 FORMAT_VERSION = 1
@@ -163,17 +162,7 @@ def save_cameras(path: str | Path, rig: CameraRig) -> None:
     """Write `rig` as soma cameras JSON (atomically: a reader never sees a half-written file)."""
     path = Path(path)
     text = _json_text(cameras_to_json_dict(rig)) + "\n"
-    temporary = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
-    try:
-        with open(temporary, "x", encoding="utf-8") as stream:
-            stream.write(text)
-        os.replace(temporary, path)
-    except OSError as error:
-        temporary.unlink(missing_ok=True)
-        raise InputError(f"{path}: cannot write: {error.strerror or error}") from None
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, text)
 
 
 def cameras_to_json_dict(rig: CameraRig) -> dict:

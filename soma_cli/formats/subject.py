@@ -7,13 +7,13 @@ one by one). Paths in subject.json are relative to the folder.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from soma_cli.errors import InputError
+from soma_cli.formats.atomic import write_text_atomic
 
 SUBJECT_FORMAT = "soma-subject"
 SKIN_WEIGHTS_FORMAT = "soma-skin-weights"
@@ -113,9 +113,7 @@ class Subject:
 
 
 def write_subject_json(root: Path, meta: dict) -> None:
-    tmp = root / ".subject.json.partial"
-    tmp.write_text(json.dumps({"format": SUBJECT_FORMAT, "version": 1, **meta}, indent=1) + "\n")
-    os.replace(tmp, root / "subject.json")
+    write_text_atomic(root / "subject.json", json.dumps({"format": SUBJECT_FORMAT, "version": 1, **meta}, indent=1) + "\n")
 
 
 def load_subject(root: str | Path) -> Subject:
@@ -152,10 +150,7 @@ def save_skin_weights(path: str | Path, weights: np.ndarray, joint_names, *, thr
         idx = np.nonzero(weights[:, j] > threshold)[0]
         if len(idx):
             out["weights"][name] = [[int(i), float(w)] for i, w in zip(idx, weights[idx, j])]
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.partial")
-    tmp.write_text(json.dumps(out, separators=(",", ":")))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(out, separators=(",", ":")))
 
 
 def load_skin_weights(path: str | Path, joint_names=None) -> tuple[np.ndarray, list[str]]:

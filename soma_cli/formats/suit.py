@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from soma_cli.errors import InputError
+from soma_cli.formats.atomic import write_text_atomic
 
 FORMAT = "soma-suit"
 VERSION = 1
@@ -122,9 +123,7 @@ def save_suit(path: str | Path, suit: Suit) -> Path:
     marker_lines = ",\n".join(f"  {json.dumps(marker)}" for marker in record["markers"])
     fields.append(f' "markers": [\n{marker_lines}\n ]')
     text = "{\n" + ",\n".join(fields) + "\n}"
-    temporary = path.with_name(f".{path.name}.partial")
-    temporary.write_text(text + "\n")
-    temporary.replace(path)
+    write_text_atomic(path, text + "\n")
     return path
 
 

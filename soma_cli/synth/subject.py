@@ -27,14 +27,11 @@ render) and writes the subject folder described in soma-formats(5) ("Subject fol
 
 from __future__ import annotations
 
-import json
-import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from soma_cli.errors import InputError
 from soma_cli.runtime import log
 
 
@@ -66,8 +63,6 @@ def _all_shots() -> tuple[str, ...]:
 
 def presets() -> dict[str, Preset]:
     """The named presets (documented in soma-synth(1))."""
-    from soma_cli.synth.motions import PROTOCOL
-
     # demo: two exercises, each performed twice (round 1 trains, round 2 tests): rendering time bounds it
     demo_shots = ("bicep_curls_1", "squats_1", "bicep_curls_2", "squats_2")
     return {
