@@ -28,6 +28,8 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("annotate", "annotate", "annotate"),
     ("bind", "bind", "bind"),
     ("residuals", "residuals", "residuals"),
+    ("train", "train", "train"),
+    ("infer", "infer", "infer"),
 ]
 
 app = typer.Typer(

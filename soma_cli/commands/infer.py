@@ -1,0 +1,195 @@
+"""`soma infer`: a trained model + a BVH motion -> a predictions store (paper section 4.1).
+
+The maths is `soma_cli.model.inference` (LBS of the displaced layers, the individual-muscle transfer);
+the pose features and joint transforms of the motion are computed as soma residuals computes them
+(`soma_cli.body.residuals.shot_residuals`, with no landmarks), so a model sees at inference the inputs it
+was trained on. The store is written one time chunk at a time.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from soma_cli.errors import InputError
+from soma_cli.runtime import log
+
+DEFAULT_BATCH = 128
+
+
+def infer(
+    model_dir: Optional[Path] = typer.Argument(
+        None, metavar="MODEL", show_default=False,
+        help="A model folder (soma train). Omitted: the last model manifest line on stdin."),
+    motion: Path = typer.Option(..., "--motion", metavar="MOTION.bvh", show_default=False,
+                                help="The motion to deform the body with, on the bind skeleton."),
+    bvh_units: str = typer.Option(
+        "cm", "--bvh-units", metavar="UNIT",
+        help="What one unit of the motion BVH is: mm, cm, dm, m, in or metres per unit (soma synth writes m)."),
+    bind: Optional[Path] = typer.Option(
+        None, "--bind", metavar="CANONICAL.zarr", show_default=False,
+        help="The canonical store the model was trained on. Default: the one soma train recorded in the model."),
+    out: Optional[Path] = typer.Option(
+        None, "--out", "-o", metavar="OUT.zarr", show_default=False,
+        help="The predictions store to write. Default: the motion's name with .predictions.zarr beside it."),
+    muscles: bool = typer.Option(False, "--muscles",
+                                 help="Also move the individual muscles of the template by their binding."),
+    muscle: Optional[str] = typer.Option(
+        None, "--muscle", metavar="NAME", show_default=False,
+        help="Only this individual muscle (implies --muscles)."),
+    skeleton_tolerance: float = typer.Option(
+        0.001, "--skeleton-tolerance", metavar="M", min=0.0,
+        help="Largest difference (metres) allowed between a joint OFFSET of the motion and the bind skeleton's."),
+    batch_size: int = typer.Option(DEFAULT_BATCH, "--batch-size", metavar="N", min=1,
+                                   help="Frames per batch (memory: about 5 x N x vertices x 12 bytes)."),
+    threads: int = typer.Option(1, "--threads", metavar="N", min=1,
+                                help="CPU threads of torch (1: fastest measured on a busy 2-core machine)."),
+    device: str = typer.Option("auto", "--device", metavar="auto|cpu|cuda",
+                               help="Where to run: auto = cuda when a GPU is available."),
+    force: bool = typer.Option(False, "--force", help="Replace the output if it exists."),
+) -> None:
+    """Deform the subject's layers with a motion: per frame D_musc, D_res = model(r*), then
+    skin = LBS(S_bind + D_musc + D_res), muscle = LBS(M_bind + D_musc), bone = LBS(B_bind) (paper 4.1).
+
+    With --muscles each individual-muscle vertex u, bound to a muscle-layer triangle with barycentric
+    coordinates b, moves by the supplementary's transfer equation u~ = u + sum_j b_j D_musc(v_j) and is
+    skinned with the triangle's interpolated weights; --muscle NAME keeps one muscle. The motion's skeleton
+    must be the bind skeleton (names, parents, OFFSETs within --skeleton-tolerance), and the template must be
+    the one the model was trained on (its digest is in the model). The store holds d_musc, d_res, skin,
+    muscle, bone (T, N, 3), faces, and with --muscles muscles (T, Nm, 3), muscle_faces, muscle_vertex_offsets
+    and attribute muscle_names. Prints one manifest line (kind "predictions") with frames and vertices.
+    """
+    import numpy as np
+
+    from soma_cli.body import residuals as core
+    from soma_cli.commands.residuals import _units_hint
+    from soma_cli.commands.train import _device
+    from soma_cli.formats.bvh import Motion, bvh_units_to_metres, read_bvh
+    from soma_cli.formats.manifest import default_output, emit, input_path
+    from soma_cli.formats.residual_source import canonical_arrays
+    from soma_cli.formats.store import create_store, open_store
+    from soma_cli.model.checkpoint import check_canonical, load_config
+
+    # 1. Options, the model's config, the template, the motion: every check before any work.
+    model_dir = input_path(model_dir, "model", "model folder")
+    out = out or default_output(motion, "predictions")
+    if out.exists() and not force:
+        raise InputError(f"{out}: output exists; pass --force to replace it, or choose another --out")
+    units_m = bvh_units_to_metres(bvh_units)
+    torch_device = _device(device)
+    config = load_config(model_dir)
+    canonical_path = bind or _recorded_canonical(config, model_dir)
+    canonical_store = open_store(canonical_path, "canonical")
+    canonical = canonical_arrays(canonical_store)
+    check_canonical(config, canonical, str(canonical_path))
+    joint_names = list(canonical_store.attrs["joint_names"])
+    if joint_names != list(config.joint_names):
+        raise InputError(f"{canonical_path}: joints {joint_names} are not the model's {config.joint_names}")
+    with_muscles = muscles or muscle is not None
+    selected = _select_muscles(canonical, list(canonical_store.attrs.get("muscle_names") or []), muscle,
+                               canonical_path) if with_muscles else None
+
+    parents = canonical["joint_parents"].astype(np.int64)
+    bind_offsets = canonical["joint_offsets"].astype(np.float64)
+    bind_world = canonical["bind_transforms"].astype(np.float64)
+    shot_motion = read_bvh(motion)
+    raw_offsets = shot_motion.skeleton.offsets
+    shot_motion = shot_motion.scaled(units_m)
+    skeleton = shot_motion.skeleton
+    root_axes = [k for k, axis in enumerate("XYZ") if f"{axis}position" in skeleton.channels[0]]
+    problem = core.skeleton_mismatch(skeleton.names, skeleton.parents, skeleton.offsets, joint_names, parents,
+                                     bind_offsets, skeleton_tolerance, root_axes)
+    if problem is not None:
+        raise InputError(f"{motion}: not the bind skeleton of {canonical_path}: {problem}"
+                         + _units_hint(skeleton, raw_offsets, joint_names, parents, bind_offsets, skeleton_tolerance,
+                                       root_axes, bvh_units))
+
+    # 2. The model.
+    import torch
+
+    from soma_cli.model.checkpoint import load_model
+    from soma_cli.model.inference import predict_batches
+
+    torch.set_num_threads(threads)
+    model, _ = load_model(model_dir, device=torch_device)
+    template = dict(canonical, **selected["arrays"]) if selected else canonical
+
+    # 3. Pose and prediction, one time chunk of `batch_size` frames at a time.
+    rest_rotations = core.rest_local_rotations(parents, bind_world)
+    n_frames, n_vertices, n_joints = shot_motion.n_frames, int(canonical["skin"].shape[0]), len(parents)
+    no_landmarks, no_weights = np.zeros((0, 3)), np.zeros((0, n_joints))
+    attrs = {"fps": shot_motion.fps, "motion": str(motion), "bvh_units_m": units_m, "model": str(model_dir),
+             "canonical": str(canonical_path), "joint_names": joint_names, "architecture": config.architecture}
+    if selected:
+        attrs["muscle_names"] = selected["names"]
+    step = max(1, min(batch_size, n_frames))
+    with create_store(out, "predictions", force=force, inputs=[model_dir, canonical_path, motion],
+                      attrs=attrs) as writer:
+        layers = {name: writer.create_array(name, (n_frames, n_vertices, 3), chunks=(step, n_vertices, 3))
+                  for name in ("d_musc", "d_res", "skin", "muscle", "bone")}
+        if selected:
+            n_muscle = int(selected["arrays"]["muscle_vertices"].shape[0])
+            layers["muscles"] = writer.create_array("muscles", (n_frames, n_muscle, 3), chunks=(step, n_muscle, 3))
+            writer.write("muscle_faces", selected["faces"])
+            writer.write("muscle_vertex_offsets", selected["offsets"])
+        writer.write("faces", canonical["faces"])
+        with log.progress("infer", total=n_frames, unit="frames") as advance:
+            for start in range(0, n_frames, step):
+                stop = min(start + step, n_frames)
+                window = Motion(skeleton, shot_motion.frame_time, shot_motion.values[start:stop])
+                translations = core.bind_local_translations(window.local_translations(), skeleton.offsets,
+                                                            bind_offsets, root_axes)
+                pose = core.shot_residuals(np.zeros((stop - start, 0, 3)), window.local_rotations(), translations,
+                                           parents, bind_world, rest_rotations, no_landmarks, no_weights)
+                for frames, outputs in predict_batches(model, pose.features, pose.transforms, template,
+                                                       batch_size=step, device=torch_device,
+                                                       muscles=bool(selected)):
+                    for name, array in layers.items():
+                        array[start + frames.start:start + frames.stop] = outputs[name]
+                advance(stop - start)
+    emit("predictions", out, frames=int(n_frames), vertices=int(n_vertices),
+         muscle_vertices=int(layers["muscles"].shape[1]) if selected else 0,
+         muscles=selected["names"] if selected else [])
+
+
+def _recorded_canonical(config, model_dir: Path) -> Path:
+    recorded = (config.training or {}).get("canonical")
+    if not isinstance(recorded, str) or not recorded:
+        raise InputError(f"{model_dir}: the model records no canonical store; pass --bind CANONICAL.zarr")
+    path = Path(recorded)
+    if not path.exists():
+        raise InputError(f"{model_dir}: the canonical store it was trained on, {path}, is gone; pass --bind "
+                         "CANONICAL.zarr (the same template, elsewhere)")
+    return path
+
+
+def _select_muscles(canonical: dict, names: list[str], only: str | None, source: Path) -> dict:
+    """The individual muscles to move -> {"names", "arrays" (muscle_vertices, muscle_bind_face,
+    muscle_bind_bary of those muscles), "faces" (local to each muscle), "offsets" (vertex ranges, K+1)}."""
+    import numpy as np
+
+    from soma_cli.model.inference import has_individual_muscles
+
+    if not has_individual_muscles(canonical) or "muscle_vertex_offsets" not in canonical:
+        raise InputError(f"{source}: the template has no individual muscles bound (rerun soma bind with the "
+                         "atlas's muscles), so --muscles/--muscle cannot be done")
+    vertex_offsets = np.asarray(canonical["muscle_vertex_offsets"], np.int64)
+    face_offsets = np.asarray(canonical.get("muscle_face_offsets", np.zeros(len(vertex_offsets))), np.int64)
+    if len(names) != len(vertex_offsets) - 1:
+        raise InputError(f"{source}: {len(names)} muscle names for {len(vertex_offsets) - 1} muscles; rerun soma bind")
+    keep = list(range(len(names)))
+    if only is not None:
+        if only not in names:
+            raise InputError(f"--muscle {only!r}: not a muscle of {source}; its muscles are {', '.join(names)}")
+        keep = [names.index(only)]
+    vertices = np.concatenate([np.arange(vertex_offsets[k], vertex_offsets[k + 1]) for k in keep])
+    faces = np.concatenate([np.asarray(canonical["muscle_faces"])[face_offsets[k]:face_offsets[k + 1]]
+                            for k in keep]) if "muscle_faces" in canonical else np.zeros((0, 3), np.int32)
+    sizes = [int(vertex_offsets[k + 1] - vertex_offsets[k]) for k in keep]
+    return {"names": [names[k] for k in keep],
+            "arrays": {"muscle_vertices": canonical["muscle_vertices"][vertices],
+                       "muscle_bind_face": canonical["muscle_bind_face"][vertices],
+                       "muscle_bind_bary": canonical["muscle_bind_bary"][vertices]},
+            "faces": np.asarray(faces, np.int32), "offsets": np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)}
