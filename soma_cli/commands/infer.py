@@ -64,9 +64,9 @@ def infer(
     import numpy as np
 
     from soma_cli.body import residuals as core
-    from soma_cli.commands.residuals import _units_hint
+    from soma_cli.commands.residuals import read_motion_on_bind_skeleton
     from soma_cli.commands.train import _device
-    from soma_cli.formats.bvh import Motion, bvh_units_to_metres, read_bvh
+    from soma_cli.formats.bvh import Motion, bvh_units_to_metres
     from soma_cli.formats.manifest import default_output, emit, input_path
     from soma_cli.formats.residual_source import canonical_arrays
     from soma_cli.formats.store import create_store, open_store
@@ -94,17 +94,10 @@ def infer(
     parents = canonical["joint_parents"].astype(np.int64)
     bind_offsets = canonical["joint_offsets"].astype(np.float64)
     bind_world = canonical["bind_transforms"].astype(np.float64)
-    shot_motion = read_bvh(motion)
-    raw_offsets = shot_motion.skeleton.offsets
-    shot_motion = shot_motion.scaled(units_m)
+    shot_motion = read_motion_on_bind_skeleton(motion, units_m, bvh_units, joint_names, parents, bind_offsets,
+                                               skeleton_tolerance, canonical_path)
     skeleton = shot_motion.skeleton
     root_axes = [k for k, axis in enumerate("XYZ") if f"{axis}position" in skeleton.channels[0]]
-    problem = core.skeleton_mismatch(skeleton.names, skeleton.parents, skeleton.offsets, joint_names, parents,
-                                     bind_offsets, skeleton_tolerance, root_axes)
-    if problem is not None:
-        raise InputError(f"{motion}: not the bind skeleton of {canonical_path}: {problem}"
-                         + _units_hint(skeleton, raw_offsets, joint_names, parents, bind_offsets, skeleton_tolerance,
-                                       root_axes, bvh_units))
 
     # 2. The model.
     import torch

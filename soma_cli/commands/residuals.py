@@ -74,7 +74,7 @@ def residuals(
     import numpy as np
 
     from soma_cli.body import residuals as core
-    from soma_cli.formats.bvh import Motion, bvh_units_to_metres, read_bvh
+    from soma_cli.formats.bvh import Motion, bvh_units_to_metres
     from soma_cli.formats.manifest import default_output, emit, input_path
     from soma_cli.formats.store import create_store, open_store
 
@@ -100,17 +100,10 @@ def residuals(
         raise InputError(f"{source}: {n_landmarks} landmarks, but the canonical store {canonical_path} binds "
                          f"{len(p_bind)} ({len(p_bind) // 4} markers); give the tracks and template of one suit")
 
-    shot_motion = read_bvh(motion)
-    raw_offsets = shot_motion.skeleton.offsets
-    shot_motion = shot_motion.scaled(units_m)
+    shot_motion = read_motion_on_bind_skeleton(motion, units_m, bvh_units, joint_names, parents, bind_offsets,
+                                               skeleton_tolerance, canonical_path)
     skeleton = shot_motion.skeleton
     root_axes = [k for k, axis in enumerate("XYZ") if f"{axis}position" in skeleton.channels[0]]
-    problem = core.skeleton_mismatch(skeleton.names, skeleton.parents, skeleton.offsets, joint_names, parents,
-                                     bind_offsets, skeleton_tolerance, root_axes)
-    if problem is not None:
-        raise InputError(f"{motion}: not the bind skeleton of {canonical_path}: {problem}"
-                         + _units_hint(skeleton, raw_offsets, joint_names, parents, bind_offsets, skeleton_tolerance,
-                                       root_axes, bvh_units))
 
     alignment = core.align_frames(n_track_frames, track_fps, shot_motion.n_frames, shot_motion.fps, offset)
     if alignment.n_frames == 0:
@@ -183,6 +176,28 @@ def _shot_name(store, source: Path) -> str:
     if isinstance(name, str) and name:
         return name
     return Path(str(source).rstrip("/")).name.split(".")[0] or "shot"
+
+
+def read_motion_on_bind_skeleton(motion: Path, units_m: float, bvh_units: str, joint_names, parents, bind_offsets,
+                                 tolerance: float, canonical_path: Path):
+    """Read a BVH motion in metres and check that it is on the bind skeleton (names, parents, count, OFFSETs
+    within `tolerance`, the root's position-channel axes excepted): InputError naming the first mismatch,
+    with a --bvh-units hint when another unit would match. Shared by soma residuals and soma infer."""
+    from soma_cli.body import residuals as core
+    from soma_cli.formats.bvh import read_bvh
+
+    shot_motion = read_bvh(motion)
+    raw_offsets = shot_motion.skeleton.offsets
+    shot_motion = shot_motion.scaled(units_m)
+    skeleton = shot_motion.skeleton
+    root_axes = [k for k, axis in enumerate("XYZ") if f"{axis}position" in skeleton.channels[0]]
+    problem = core.skeleton_mismatch(skeleton.names, skeleton.parents, skeleton.offsets, joint_names, parents,
+                                     bind_offsets, tolerance, root_axes)
+    if problem is not None:
+        raise InputError(f"{motion}: not the bind skeleton of {canonical_path}: {problem}"
+                         + _units_hint(skeleton, raw_offsets, joint_names, parents, bind_offsets, tolerance,
+                                       root_axes, bvh_units))
+    return shot_motion
 
 
 def _units_hint(skeleton, raw_offsets, joint_names, parents, bind_offsets, tolerance, root_axes, given) -> str:
