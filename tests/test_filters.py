@@ -113,13 +113,14 @@ def reference_median(x, window):
     out = np.full_like(x, np.nan)
     n = x.shape[0]
     for t in range(n):
-        radius = min(half, t, n - 1 - t)
         for landmark in range(x.shape[1]):
             if np.isnan(x[t, landmark, 0]):
                 continue
-            samples = x[t - radius : t + radius + 1, landmark]
-            samples = samples[~np.isnan(samples[:, 0])]
-            out[t, landmark] = np.median(samples, axis=0)
+            radius = 0
+            while (radius < half and t - radius - 1 >= 0 and t + radius + 1 < n
+                   and not np.isnan(x[t - radius - 1, landmark, 0]) and not np.isnan(x[t + radius + 1, landmark, 0])):
+                radius += 1
+            out[t, landmark] = np.median(x[t - radius : t + radius + 1, landmark], axis=0)
     return out
 
 
@@ -155,8 +156,18 @@ def test_median_edges_shrink_and_missing_stays_missing():
     np.testing.assert_array_equal(out[0, 0], [10.0] * 3)
     assert np.isnan(out[3]).all()
     np.testing.assert_array_equal(out[1, 0], [2.0] * 3)  # frames 0..2 -> {10, 1, 2}
-    np.testing.assert_array_equal(out[2, 0], [3.0] * 3)  # frames 0..4 but 3 -> {10, 1, 2, 4} -> (2 + 4) / 2
-    np.testing.assert_array_equal(out[4, 0], [4.5] * 3)  # radius 1 (one frame from the end): {NaN, 4, 5}
+    np.testing.assert_array_equal(out[2, 0], [2.0] * 3)  # frame 3 missing: radius 0, the sample itself
+    np.testing.assert_array_equal(out[4, 0], [4.0] * 3)  # frame 3 missing: radius 0
+
+
+def test_median_does_not_lag_a_moving_marker_next_to_a_gap():
+    """A lopsided window (valid samples only before t) would return a past position: 2 cm of lag here."""
+    t = np.arange(20, dtype=np.float64)
+    x = np.stack([0.02 * t, np.zeros_like(t), np.ones_like(t)], axis=-1)[:, None, :]  # 2 cm per frame
+    x[11:13] = np.nan
+    out = temporal_median(x, 5)
+    finite = np.isfinite(out[:, 0, 0])
+    np.testing.assert_allclose(out[finite, 0], x[finite, 0], atol=1e-12)
 
 
 def test_median_rejects_even_windows():

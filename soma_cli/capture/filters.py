@@ -83,12 +83,13 @@ def temporal_median(x: np.ndarray, window: int) -> np.ndarray:
     x: (T, ..., D) float, time first (tracks: (T, L, 3)); window: odd int >= 1 -> (T, ..., D) float64.
     For every sample, each coordinate becomes the median of that coordinate over the frames
     t - h .. t + h, h = (window - 1) / 2, as in the paper; choices the paper leaves open:
-    - Missing data (a sample with any NaN coordinate counts as missing): the median is over the valid
-      samples of the window only, and a missing sample stays missing (the filter smooths, it does not
-      fill; that is `gaps.fill_gaps_linear`'s job).
-    - Edges: the window shrinks symmetrically, h_t = min(h, t, T - 1 - t), so it stays centred and the
-      first and last frames are kept as they are (a one-sided window would pull the ends towards the
-      interior).
+    - Missing data (a sample with any NaN coordinate counts as missing): the window shrinks
+      symmetrically to the largest radius r <= h whose frames t - r .. t + r are all valid, and a missing
+      sample stays missing (the filter smooths, it does not fill; that is `gaps.fill_gaps_linear`'s job).
+      A median over the valid samples of a lopsided window would lag a moving marker by a frame or more
+      (a squat moves the hips ~2 cm per frame at 25 Hz): kept centred, a monotone stretch is unchanged.
+    - Edges: the same rule (frames outside the shot are missing), so the window stays centred and the
+      first and last frames are kept as they are.
     window = 1 returns the input (with partly-NaN samples made fully NaN).
     """
     _check_window(window)
@@ -105,8 +106,13 @@ def temporal_median(x: np.ndarray, window: int) -> np.ndarray:
     padded = np.pad(x, padding, constant_values=np.nan)
     # frame t + offset of the input sits at padded index t + half + offset; the shrinking edge window
     # drops offsets beyond min(t, T - 1 - t), which only the first and last `half` frames have
-    frame = np.arange(n_frames).reshape((n_frames,) + (1,) * (x.ndim - 1))
-    radius = np.minimum(half, np.minimum(frame, n_frames - 1 - frame))
+    valid_padded = np.pad(valid, padding[:-1], constant_values=False)
+    radius = np.zeros(valid.shape, dtype=np.int64)
+    centred = valid.copy()
+    for offset in range(1, half + 1):  # the run of valid frames on both sides, outwards from t
+        centred &= valid_padded[half - offset: half - offset + n_frames] & valid_padded[half + offset: half + offset + n_frames]
+        radius += centred
+    radius = radius[..., None]
     result = np.empty_like(x)
     block = max(1, _MEDIAN_BLOCK_ELEMENTS // max(x[0].size, 1))
     for start in range(0, n_frames, block):
