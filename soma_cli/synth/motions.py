@@ -495,9 +495,10 @@ def _timeline(n_frames: int, fps: float, rng, *, rep_period_s: float, setup_s: f
     start, stop = hold_s + setup_s, end - hold_s - setup_s
     active = stop - start
     if active < 0.8 * rep_period_s:
-        need = 2 * (hold_s + setup_s) + 0.8 * rep_period_s
-        raise InputError(f"duration {end + 1 / fps:.1f} s is too short for {exercise}: it needs at least "
-                         f"{need:.1f} s (hold, set-up, one repetition, and back); ask for a longer shot")
+        need = 2 * (hold_s + setup_s) + 0.8 * rep_period_s + 1 / fps  # a shot of T frames spans (T - 1) / fps
+        raise InputError(f"duration {end + 1 / fps:.2f} s is too short for {exercise}: it needs at least "
+                         f"{np.ceil(need * 10) / 10:.1f} s (hold, set-up, one repetition, and back); ask for a "
+                         "longer shot")
     n_reps = max(1, int(round(active / rep_period_s)))
     u = np.clip((t - start) / active, 0.0, 1.0)
     ramp = min(0.5, 0.5 * rep_period_s / active)
