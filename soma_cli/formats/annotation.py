@@ -19,7 +19,7 @@ import numpy as np
 
 from soma_cli.anatomy.atlas import DEFAULT_DICTIONARY, DICTIONARY_SIZES, AtlasMarkers, marker_label
 from soma_cli.errors import InputError
-from soma_cli.formats.atomic import write_text_atomic
+from soma_cli.formats.textfile import read_text_file, write_text_atomic
 
 FORMAT_NAME = "soma-annotation"
 FORMAT_VERSION = 1
@@ -126,18 +126,7 @@ def load_annotation(path: str | Path, partial: bool = False) -> Annotation:
     """Read an annotation JSON file (`partial`: manual corners, see the format). InputError naming the file."""
     path = Path(path)
     source = str(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{source}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"{source}: is a directory, not an annotation JSON file") from None
-    except OSError as error:
-        raise InputError(f"{source}: cannot read: {error.strerror or error}") from None
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise InputError(f"{source}: not a text file (expected annotation JSON)") from None
+    text = read_text_file(path, "an annotation JSON file", "annotation JSON")
     try:
         document = json.loads(text, parse_constant=_refuse_constant)
     except json.JSONDecodeError as error:

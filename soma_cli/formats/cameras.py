@@ -23,7 +23,7 @@ import numpy as np
 from soma_cli.body.rotations import axis_angle_to_matrix
 from soma_cli.capture.camera_model import Camera, CameraRig
 from soma_cli.errors import InputError
-from soma_cli.formats.atomic import write_text_atomic
+from soma_cli.formats.textfile import read_text_file, write_text_atomic
 
 FORMAT_NAME = "soma-cameras"
 FORMAT_VERSION = 1
@@ -128,19 +128,8 @@ def load_cameras(path: str | Path, *, default_size: tuple[int, int] | None = Non
     """
     path = Path(path)
     source = str(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{source}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"{source}: is a directory, not a camera calibration file") from None
-    except OSError as error:
-        raise InputError(f"{source}: cannot read: {error.strerror or error}") from None
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise InputError(f"{source}: not a text file (expected soma cameras JSON, calibration TOML or OpenCV YAML)") \
-            from None
+    text = read_text_file(path, "a camera calibration file",
+                          "soma cameras JSON, calibration TOML or OpenCV YAML")
     head = text.lstrip()
     if head.startswith(("%YAML", "<?xml", "<opencv_storage")):
         return _rig_from_opencv(text, source, path.stem, default_size)

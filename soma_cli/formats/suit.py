@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from soma_cli.errors import InputError
-from soma_cli.formats.atomic import write_text_atomic
+from soma_cli.formats.textfile import write_text_atomic
 
 FORMAT = "soma-suit"
 VERSION = 1

@@ -65,6 +65,17 @@ JOINT_NAMES: tuple[str, ...] = (
 )
 """The CMU (cgspeed) BVH joints in their file order."""
 
+def mirror_joint_name(name: str) -> str:
+    """The other side's joint name (LeftArm <-> RightArm, LHipJoint <-> RHipJoint, LThumb <-> RThumb); midline
+    names unchanged."""
+    for a, b in (("Left", "Right"), ("Right", "Left")):
+        if name.startswith(a):
+            return b + name[len(a):]
+    if name[:1] in "LR" and name[1:2].isupper():
+        return {"L": "R", "R": "L"}[name[0]] + name[1:]
+    return name
+
+
 RIG_BONE_NAME = {"LeftHandIndex1": "LeftHandFinger1", "RightHandIndex1": "RightHandFinger1"}
 """Joints whose bone is named differently in MPFB2's rig.cmu_mb.json (all others: the same name)."""
 

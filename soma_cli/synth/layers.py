@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from soma_cli.errors import ComputeError
+from soma_cli.synth.body import mirror_joint_name
 
 FAT_MM: dict[str, tuple[float, float]] = {
     "Hips": (16.0, 22.0), "LHipJoint": (18.0, 24.0), "LeftUpLeg": (14.0, 14.0), "LeftLeg": (4.0, 7.0),
@@ -81,19 +82,13 @@ class Layers:
     muscle_thickness: np.ndarray
 
 
-def _mirror_name(name: str) -> str:
-    if name.startswith("Left"):
-        return "Right" + name[4:]
-    if name in ("LHipJoint", "LThumb"):
-        return "R" + name[1:]
-    return name
 
 
 def region_table(table: dict[str, tuple[float, float]], joint_names) -> np.ndarray:
     """(J, 2) metres: each joint's (front, back) entry of `table` (mm), right joints from their left twin."""
     out = np.zeros((len(joint_names), 2))
     for name, value in table.items():
-        for side in {name, _mirror_name(name)}:
+        for side in {name, mirror_joint_name(name)}:
             if side in joint_names:
                 out[list(joint_names).index(side)] = value
     return out * 1e-3

@@ -82,6 +82,7 @@ import numpy as np
 from soma_cli.body.kinematics import forward_kinematics
 from soma_cli.body.rotations import axis_angle_to_matrix, matrix_to_quaternion
 from soma_cli.errors import InputError
+from soma_cli.synth.body import mirror_joint_name
 
 EXERCISES: tuple[str, ...] = (
     "walking", "squats", "lunges", "push_ups", "arm_rotation",
@@ -185,14 +186,6 @@ _RENAMED = {"LeftHandFinger1": "LeftHandIndex1", "RightHandFinger1": "RightHandI
 """MPFB2's names for the CMU index-finger joints (read as the CMU names)."""
 
 
-def _mirror(name: str) -> str:
-    """The other side's joint name (LeftArm <-> RightArm, LHipJoint <-> RHipJoint); midline names unchanged."""
-    for a, b in (("Left", "Right"), ("Right", "Left")):
-        if name.startswith(a):
-            return b + name[len(a):]
-    if name[:1] in "LR" and name[1:2].isupper():
-        return {"L": "R", "R": "L"}[name[0]] + name[1:]
-    return name
 
 
 def _side_of(name: str) -> float:
@@ -206,7 +199,7 @@ def _side_of(name: str) -> float:
 
 def _canonical(name: str) -> str:
     """The left-side name standing for `name` in `_AXES` / `JOINT_LIMITS_DEG`."""
-    return name if _side_of(name) >= 0 else _mirror(name)
+    return name if _side_of(name) >= 0 else mirror_joint_name(name)
 
 
 def _unit(v):
@@ -248,7 +241,7 @@ class _Rig:
         return self.index[name]
 
     def pair(self, left_name: str) -> tuple[int, int]:
-        return self.index[left_name], self.index[_mirror(left_name)]
+        return self.index[left_name], self.index[mirror_joint_name(left_name)]
 
     def direction(self, name: str, side: float) -> np.ndarray:
         """A named body direction (3,) in world coordinates; lateral/medial for `side` (0: left)."""
@@ -296,7 +289,7 @@ def _rig(skeleton) -> _Rig:
     if not (len(names) == parents.size == len(offsets)):
         raise InputError(f"skeleton: {len(names)} names, {parents.size} parents and {len(offsets)} offsets; "
                          "they must match")
-    needed = [n for left in _AXES for n in {left, _mirror(left)}]
+    needed = [n for left in _AXES for n in {left, mirror_joint_name(left)}]
     missing = [n for n in needed if n not in names]
     if missing:
         raise InputError(f"skeleton: joints {', '.join(missing)} missing; the motions need the 31-joint CMU "
@@ -334,7 +327,7 @@ def _rig(skeleton) -> _Rig:
         elif child is None:
             d = offsets[k]
         else:
-            d = offsets[index[child if side[k] >= 0 else _mirror(child)]]
+            d = offsets[index[child if side[k] >= 0 else mirror_joint_name(child)]]
         d = d / np.linalg.norm(d)
         if _canonical(name) in _REFERENCE_FORWARD:
             reference[k] = shortest_arc(d, forward)
@@ -624,7 +617,7 @@ class _Pose:
 
     def add(self, name, s1=0.0, s2=0.0, tw=0.0, both=True, scale_sides=True):
         """Add angles (T,) or scalars to a joint (and its mirror when `both`)."""
-        names = [name, _mirror(name)] if both and _mirror(name) != name else [name]
+        names = [name, mirror_joint_name(name)] if both and mirror_joint_name(name) != name else [name]
         for nm in names:
             k = self.rig.j(nm)
             f = self.asym[self.rig.side[k]] if scale_sides and self.rig.side[k] != 0 else 1.0
@@ -635,8 +628,8 @@ class _Pose:
     def set(self, name, s1, s2, tw):
         k = self.rig.j(name)
         self.angles[:, k] = np.stack(np.broadcast_arrays(s1, s2, tw), axis=-1)
-        if _mirror(name) != name:
-            self.angles[:, self.rig.j(_mirror(name))] = self.angles[:, k]
+        if mirror_joint_name(name) != name:
+            self.angles[:, self.rig.j(mirror_joint_name(name))] = self.angles[:, k]
 
     def set_arms(self, upper, fore, hint, side=None):
         for s in (("Left", "Right") if side is None else (side,)):

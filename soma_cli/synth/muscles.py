@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from soma_cli.errors import ComputeError
+from soma_cli.synth.body import mirror_joint_name
 
 BOTTOM_DEPTH = 0.15
 """How far the bottom of a muscle sits above the bone layer, as a fraction of the local muscle thickness."""
@@ -99,12 +100,6 @@ class Muscle:
     depth: np.ndarray
 
 
-def _mirror_joint(name: str) -> str:
-    if name.startswith("Left"):
-        return "Right" + name[4:]
-    if name in ("LHipJoint", "LThumb"):
-        return "R" + name[1:]
-    return name
 
 
 def _facing(normals: np.ndarray, facing: tuple[str, float]) -> np.ndarray:
@@ -115,7 +110,7 @@ def _facing(normals: np.ndarray, facing: tuple[str, float]) -> np.ndarray:
 
 def _select(rule: MuscleRule, side: float, layers, body) -> np.ndarray:
     """Muscle-layer vertices (N,) bool meeting `rule` on the side `side` (+1 left, -1 right)."""
-    name = (lambda n: n) if side > 0 else _mirror_joint
+    name = (lambda n: n) if side > 0 else mirror_joint_name
     dominant = body.weights.argmax(axis=1)
     chosen = np.isin(dominant, [body.joint_index(name(j)) for j in rule.joints])
     points = layers.muscle
@@ -248,7 +243,7 @@ def make_muscles(body, layers) -> list[Muscle]:
             claim = np.zeros(n, bool)
             claim[covered] = True
             taken |= claim | ((neighbours @ claim.astype(np.float64)) > 0)  # a free ring between muscles
-            acts_on = rule.acts_on if side > 0 else _mirror_joint(rule.acts_on)
+            acts_on = rule.acts_on if side > 0 else mirror_joint_name(rule.acts_on)
             muscles.append(Muscle(name=base + suffix, acts_on=acts_on, action=rule.action, region=covered,
                                   region_faces=region.astype(np.int64), vertices=vertices, faces=mesh_faces,
                                   layer_vertex=layer_vertex, depth=depth))

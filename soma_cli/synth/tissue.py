@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from soma_cli.errors import InputError
+from soma_cli.synth.body import mirror_joint_name
 
 BULGE_MM: dict[str, float] = {
     "biceps": 15.0, "triceps": -5.0, "deltoid": 10.0, "pectoral": 8.0, "latissimus": 8.0, "abdominals": 8.0,
@@ -148,14 +149,6 @@ def rotation_angle(rotations: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip(cosine, -1.0, 1.0))
 
 
-def _mirror(name: str) -> str:
-    """The joint's twin on the other side ("LeftArm" <-> "RightArm", "LHipJoint" <-> "RHipJoint")."""
-    for a, b in (("Left", "Right"), ("LHip", "RHip"), ("LThumb", "RThumb")):
-        if name.startswith(a):
-            return b + name[len(a):]
-        if name.startswith(b):
-            return a + name[len(b):]
-    return name
 
 
 def _base_name(muscle_name: str) -> str:
@@ -278,7 +271,7 @@ def build_tissue(body, layers, muscles, parameters: TissueParameters | None = No
         if base not in parameters.bulge_mm:
             raise InputError(f"tissue parameters: no bulge for muscle {base!r}; give bulge_mm[{base!r}]")
         patterns.append((muscle.region, muscle_pattern(muscle, layers, quality, parameters.tangential_ratio)))
-        left = _mirror(muscle.acts_on) if muscle.acts_on.startswith("Right") else muscle.acts_on
+        left = mirror_joint_name(muscle.acts_on) if muscle.acts_on.startswith("Right") else muscle.acts_on
         joints = SPINE_JOINTS if muscle.acts_on == "Spine" else (muscle.acts_on,)
         drivers.append((np.array([body.joint_index(j) for j in joints]),
                         np.radians(parameters.full_angle_deg[left])))
@@ -294,7 +287,7 @@ def build_tissue(body, layers, muscles, parameters: TissueParameters | None = No
     creases = []
     positions = body.joint_positions
     for left, (child, width) in CREASE_JOINTS.items():
-        for name, child_name in ((left, child), (_mirror(left), _mirror(child))):
+        for name, child_name in ((left, child), (mirror_joint_name(left), mirror_joint_name(child))):
             j = body.joint_index(name)
             e = positions[body.joint_index(child_name)] - positions[j]
             e /= np.linalg.norm(e)
