@@ -2,7 +2,9 @@
 
 One rendered 1920x1080 frame holds 300 DICT_4X4_1000 markers of ~30 px (random rotation, up to 25%
 foreshortening, white quiet zone, blur sigma 0.6 px, noise sigma 2 grey levels), whose corners are
-known exactly (soma_cli.capture.detection.draw_markers). Each detector runs on it `--repeats` times
+known exactly (soma_cli.capture.detection.draw_markers). soma's detector is the whole of
+MarkerDetector.detect: OpenCV's candidates (one threshold window), edge-line corner refinement and
+soma's own id reading of every candidate. Each detector runs on it `--repeats` times
 on one thread (as in soma's worker processes); the table gives the median milliseconds per frame,
 the recall (true ids found / 300), wrong ids, the corner RMS error against the truth, and the time
 relative to OpenCV's defaults. The ratio uses the thread's CPU time (time.thread_time), which a

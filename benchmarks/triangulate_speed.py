@@ -23,9 +23,15 @@ so the times include undistortion. Methods:
   subset with one more camera excluded, down to 2 cameras), on cv2-undistorted pixels so that its
   error is comparable. Runs on --ransac-points points.
 
-aniposelib is not a soma dependency: `pip install --no-deps aniposelib` plus jax, numba, toml, tqdm
-and pandas (its own opencv-contrib-python requirement would clash with soma's OpenCV). Without it
-its rows are skipped with a message. Prints one table; ratios are soma's points/s over the peer's.
+aniposelib is not a soma dependency. Install it beside the environment, not into it (its
+opencv-contrib-python requirement would clash with soma's OpenCV, and numba may want another numpy):
+
+    .venv/bin/pip install --target /tmp/anipose_site --no-deps aniposelib==0.8.0 jax jaxlib ml_dtypes \
+        opt_einsum numba llvmlite toml pandas
+    PYTHONPATH=/tmp/anipose_site .venv/bin/python benchmarks/triangulate_speed.py
+
+(measured with aniposelib 0.8.0, jax 0.10.2, numba 0.68.1, numpy 2.4.6). Without it its rows are
+skipped with a message. Prints one table; ratios are soma's points/s over the peer's.
 """
 
 from __future__ import annotations
@@ -176,7 +182,7 @@ def main() -> None:
     except ImportError as error:
         have_anipose = False
         print(f"aniposelib not installed ({error}): its rows are skipped "
-              "(pip install --no-deps aniposelib; pip install jax numba toml tqdm pandas)")
+              "(see this script's docstring: pip install --target DIR --no-deps ..., then PYTHONPATH=DIR)")
 
     rows = []
     rates = {}

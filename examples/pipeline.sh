@@ -4,8 +4,9 @@
 #   bash examples/pipeline.sh [PRESET [WORK_DIR]]     (default: demo out/demo)
 #
 # SOMA_SUBJECT=DIR uses an existing subject folder instead of making one with soma synth.
-# synth -> annotate -> bind; then per shot: detect | triangulate | filter | residuals; then the scores
-# of the reconstructed tracks and residuals against the subject's ground truth.
+# synth -> annotate -> bind; per shot: detect | triangulate | filter | residuals; the capture scored
+# against the subject's ground truth; train on the training shots; eval on the test shots (LBS vs SOMA,
+# with the truth); export a test motion as an OBJ sequence. The last thing printed is the evaluation table.
 set -euo pipefail
 PRESET="${1:-demo}"
 WORK="${2:-out/$PRESET}"
@@ -31,3 +32,25 @@ for shot in $shots; do
 done
 
 python "$(dirname "$0")/score_capture.py" "$SUBJECT" "$WORK"
+
+# the shot lists of each split, one store per line, for train/eval here and for batch_eval.sh / ablations.sh
+for split in train test; do
+    python - "$SUBJECT/subject.json" "$split" "$WORK" >"$WORK/$split.shots" <<'PY'
+import json, sys
+for shot in json.load(open(sys.argv[1]))["shots"]:
+    if shot["split"] == sys.argv[2]:
+        print(f"{sys.argv[3]}/{shot['name']}.residuals.zarr")
+PY
+done
+train_stores=$(cat "$WORK/train.shots")
+test_stores=$(cat "$WORK/test.shots")
+first_test=$(head -n 1 "$WORK/test.shots")
+first_test=$(basename "$first_test" .residuals.zarr)
+# shellcheck disable=SC2086  # word splitting of the store lists is intended
+soma train $train_stores --bind "$WORK/canonical.zarr" -o "$WORK/soma" --force >"$WORK/train.json"
+mkdir -p "$WORK/export"
+soma export --model "$WORK/soma" --motion "$SUBJECT/shots/$first_test/motion.bvh" --bvh-units m \
+    --format obj --layer skin --colors -o "$WORK/export/$first_test" --force >"$WORK/export.json"
+# shellcheck disable=SC2086
+soma eval --model "$WORK/soma" $test_stores --truth "$SUBJECT/truth/truth.zarr" --csv "$WORK/eval.csv" --force \
+    >"$WORK/eval.json"

@@ -30,6 +30,9 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("residuals", "residuals", "residuals"),
     ("train", "train", "train"),
     ("infer", "infer", "infer"),
+    ("eval", "eval", "evaluate"),
+    ("export", "export", "export"),
+    ("view", "view", "view"),
 ]
 
 app = typer.Typer(

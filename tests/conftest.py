@@ -8,6 +8,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parent / "data"
 
+pytest_plugins = ["conftest_reliability"]  # prints the reliability table (tests/reliability.py)
+
 os.environ.setdefault("SOMA_NO_PROGRESS", "1")
 
 

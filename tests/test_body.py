@@ -323,3 +323,30 @@ def test_walk01_pose_features_and_skinning_follow_the_skeleton():
     residual = lbs.inverse_residual(skinned, points, np.eye(19)[joint_of], relative)
     np.testing.assert_allclose(residual, 0.0, atol=1e-9)
     assert lbs.pose_features(motion.local_rotations()).shape == (101, 18 * 9)
+
+
+def test_dual_quaternion_skinning_is_rigid_for_one_joint_and_keeps_a_twisted_radius():
+    from soma_cli.body.lbs import dual_quaternion_skinning, linear_blend_skinning
+    from soma_cli.body.rotations import axis_angle_to_matrix
+
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(50, 3))
+    transforms = np.tile(np.eye(4), (4, 2, 1, 1))
+    transforms[:, :, :3, :3] = axis_angle_to_matrix(rng.normal(size=(4, 2, 3)))
+    transforms[:, :, :3, 3] = rng.normal(size=(4, 2, 3))
+    one_hot = np.zeros((50, 2))
+    one_hot[np.arange(50), rng.integers(0, 2, 50)] = 1.0
+    np.testing.assert_allclose(dual_quaternion_skinning(points, one_hot, transforms),
+                               linear_blend_skinning(points, one_hot, transforms), atol=1e-12)
+    # a half-half blend of identity and a 170-degree twist about y: LBS pulls points towards the axis
+    # (the candy wrapper), DQS turns them by 85 degrees at their radius
+    ring = np.stack([np.cos(np.linspace(0, 2 * np.pi, 12)), np.zeros(12), np.sin(np.linspace(0, 2 * np.pi, 12))], 1)
+    twist = np.tile(np.eye(4), (1, 2, 1, 1))
+    twist[0, 1, :3, :3] = axis_angle_to_matrix(np.array([0.0, np.radians(170.0), 0.0]))
+    half = np.full((12, 2), 0.5)
+    dqs = dual_quaternion_skinning(ring, half, twist)[0]
+    lbs = linear_blend_skinning(ring, half, twist)[0]
+    np.testing.assert_allclose(np.linalg.norm(dqs[:, [0, 2]], axis=1), 1.0, atol=1e-12)
+    assert np.linalg.norm(lbs[:, [0, 2]], axis=1).max() < 0.1
+    expected = ring @ axis_angle_to_matrix(np.array([0.0, np.radians(85.0), 0.0])).T
+    np.testing.assert_allclose(dqs, expected, atol=1e-12)

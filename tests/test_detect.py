@@ -1,4 +1,5 @@
-"""soma detect: marker detection on OpenCV's real tutorial photos, on rendered videos with known corners
+"""soma detect: marker detection on OpenCV's real tutorial photos (custom dictionary; the gold
+comparisons are in test_detect_gold.py), on rendered videos with known corners
 (gap filling, corrupt frames, suits, parallel and resumed runs, bad inputs), and the OpenPose import of
 Pose2Sim's real demo session."""
 
@@ -39,85 +40,7 @@ ARUCO = DATA / "aruco"
 POSE2SIM = DATA / "pose2sim"
 QUALISYS = DATA / "calibration" / "Calib_qualisys.toml"
 
-# --- OpenCV's tutorial photos ----------------------------------------------------------------------
-
-GOLD = json.loads((ARUCO / "ground_truth_from_opencv_tests.json").read_text())
-PHOTO_TESTS = [key for key, test in GOLD.items() if "markers" in test]  # diamondmarkers has ids only
-
-
-def _custom_bits() -> np.ndarray:
-    from soma_cli.commands.detect import _read_custom_dictionary
-
-    return _read_custom_dictionary(ARUCO / "tutorial_dict.yml")
-
-
-def _photo_settings(test: dict) -> DetectorSettings:
-    if test["dictionary"].startswith("custom"):
-        return DetectorSettings("tutorial_dict.yml", custom_bits=_custom_bits())
-    return DetectorSettings(test["dictionary"])
-
-
-@pytest.mark.parametrize("key", PHOTO_TESTS)
-def test_tutorial_photos_give_opencvs_gold_ids_and_corners(key):
-    """Every gold marker is found with its id and nothing else; corners agree with the gold ones.
-
-    The gold corners come from OpenCV's own test, i.e. from unrefined contour corners, which lie on the
-    dark side of each edge (on renders with known corners: ~0.8 px inside the marker). Ours are refined
-    onto the edges, so they sit a little outside the gold ones: measured mean radial offset 0.46-0.63 px,
-    largest distance 1.62 px (choriginal.jpg), medians under 1 px."""
-    import cv2
-
-    test = GOLD[key]
-    image = cv2.imread(str(ARUCO / test["image"]))
-    found = MarkerDetector(_photo_settings(test)).detect(image)
-    gold = {m["id"]: np.array(m["corners_xy"], dtype=np.float64) for m in test["markers"]}
-    assert sorted(found.ids.tolist()) == sorted(gold)
-    assert len(found) == test["expected_marker_count"]
-    distance, radial = [], []
-    for marker_id, corners in zip(found.ids, found.corners.astype(np.float64)):
-        reference = gold[int(marker_id)]
-        outward = reference - reference.mean(axis=0)
-        outward /= np.linalg.norm(outward, axis=1, keepdims=True)
-        distance.append(np.linalg.norm(corners - reference, axis=1))
-        radial.append(np.sum((corners - reference) * outward, axis=1))
-    distance, radial = np.concatenate(distance), np.concatenate(radial)
-    assert distance.max() < 1.8
-    assert np.median(distance) < 1.0
-    assert 0.2 < radial.mean() < 0.9
-    assert np.all((found.quality > 0) & (found.quality <= 1))
-
-
-def _board_residual(ids, corners) -> float:
-    """RMS distance (px) of corners from the best homography image of the 5 x 7 grid board, the
-    marker separation (relative to the marker side) fitted too."""
-    import cv2
-    from scipy.optimize import minimize_scalar
-
-    ids = np.asarray(ids)
-    pixels = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
-    square = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.float64)
-
-    def rms(separation):
-        origin = np.stack([ids % 5, ids // 5], axis=-1) * (1 + separation)
-        board = (origin[:, None, :] + square[None]).reshape(-1, 2)
-        homography, _ = cv2.findHomography(board, pixels, 0)
-        projected = cv2.perspectiveTransform(board[None], homography)[0]
-        return float(np.sqrt(np.mean(np.sum((projected - pixels) ** 2, axis=1))))
-
-    return minimize_scalar(rms, bounds=(0.05, 0.6), method="bounded").fun
-
-
-def test_refined_corners_fit_the_flat_board_better_than_opencvs():
-    """gboriginal.png is a photo of a flat grid board: its 140 true corners are one homography image of
-    the board. Our corners lie nearer to such an image than the gold (OpenCV) ones: measured RMS
-    0.37 px against 0.68 px."""
-    import cv2
-
-    test = GOLD["can_find_gboriginal"]
-    found = MarkerDetector(_photo_settings(test)).detect(cv2.imread(str(ARUCO / test["image"])))
-    ours = _board_residual(found.ids, found.corners)
-    gold = _board_residual([m["id"] for m in test["markers"]], [m["corners_xy"] for m in test["markers"]])
-    assert ours < 0.6 * gold, (ours, gold)
+# --- OpenCV's tutorial photos (the gold comparisons: tests/test_detect_gold.py) ----------------------------
 
 
 def test_cli_reads_a_custom_dictionary_file(tmp_path):
@@ -199,6 +122,64 @@ def test_opencv_corners_are_what_the_refinement_improves():
     after = np.sqrt(np.mean(np.sum((refined - reference) ** 2, axis=-1)))
     assert after < before / 5, (before, after)
     assert quality.shape == (len(quads), 4)
+
+
+def test_ids_read_from_refined_corners_find_small_markers_opencv_rejects():
+    """16 px markers, blur 0.8 px, noise 3 grey levels (120 markers): OpenCV's own reading (soma's
+    parameters, corner_refinement none) finds 172 of 360 over three renders and misreads 1; soma,
+    reading every candidate again from the refined corners, finds 302 and misreads none. Measured."""
+    soma = MarkerDetector(DetectorSettings())
+    opencv = MarkerDetector(DetectorSettings(corner_refinement="none"))
+    found = {"soma": 0, "opencv": 0}
+    wrong = {"soma": 0, "opencv": 0}
+    errors = []
+    for seed in range(3):
+        ids, corners = _layout(15, 16.0, size=(1280, 720), seed=seed)
+        image = draw_markers((1280, 720), soma.dictionary, ids, corners, blur_px=0.8, noise=3, seed=seed)
+        truth = {int(i): c for i, c in zip(ids, corners)}
+        for name, detector in (("soma", soma), ("opencv", opencv)):
+            result = detector.detect(image)
+            right = [k for k, i in enumerate(result.ids) if int(i) in truth
+                     and np.linalg.norm(result.corners[k].mean(axis=0) - truth[int(i)].mean(axis=0)) < 5]
+            found[name] += len(right)
+            wrong[name] += len(result) - len(right)
+            if name == "soma":  # corner order too: corner 0 is the marker's top-left, whatever the candidate's
+                errors += [np.linalg.norm(result.corners[k] - truth[int(result.ids[k])], axis=1) for k in right]
+    n_markers = 3 * len(ids)
+    assert found["soma"] >= 0.75 * n_markers and found["soma"] >= 1.6 * found["opencv"], (found, n_markers)
+    assert wrong["soma"] == 0
+    assert np.sqrt(np.mean(np.concatenate(errors) ** 2)) < 0.35
+
+
+def test_identify_markers_soft_decoding():
+    """The id whose cells best explain the evidence wins when it is clearly better than every other id:
+    exact cells, one weak cell read wrong, and a candidate halfway between two ids (rejected)."""
+    import cv2
+
+    from soma_cli.capture.detection import dictionary_codes, identify_markers
+
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_1000)
+    codes = dictionary_codes(dictionary)
+    assert codes.min_distance == 2 and codes.signs.shape == (4000, 16)
+    n_ids = 1000
+    row = 2 * n_ids + 123                                   # id 123 read from its corner 2
+    clean = 0.4 * codes.signs[row]
+    weak_wrong = clean.copy()
+    weak_wrong[5] = -0.05 * codes.signs[row, 5]             # one cell blurred just past the middle
+    # halfway between id 123 and its nearest other id: the cells where they differ carry no evidence
+    distance = (16 - codes.signs @ codes.signs[row]) / 2
+    distance[codes.id == 123] = 99
+    other = int(np.argmin(distance))
+    halfway = np.where(codes.signs[other] == codes.signs[row], clean, 0.0)
+    noise = np.random.default_rng(0).uniform(-0.5, 0.5, (200, 16))
+    marker_id, rotation, gap = identify_markers(np.stack([clean, weak_wrong, halfway, *noise]), codes)
+    assert marker_id[:3].tolist() == [123, 123, -1] and rotation[:2].tolist() == [2, 2]
+    assert gap[0] >= 2 * 2 * 0.4 - 1e-6 and gap[1] > 0.8
+    assert np.mean(marker_id[3:] >= 0) < 0.05             # random cells rarely name an id clearly
+    # the hard reading and the full soft decoding agree where both apply
+    exact = np.stack([0.3 * codes.signs[r] for r in range(0, 4000, 97)])
+    ids_exact, rotations_exact, _ = identify_markers(exact, codes)
+    assert np.array_equal(ids_exact, codes.id[::97]) and np.array_equal(rotations_exact, codes.rotation[::97])
 
 
 def test_inverted_markers():

@@ -85,3 +85,56 @@ def test_info_on_every_store_kind_the_pipeline_writes(tiny_subject, tmp_path):
         assert info["kind"] == kind and info["arrays"] and info["bytes_on_disk"] > 0
         text = run("info", path)
         assert f"{kind} store" in text.stdout
+
+    # the learning half of the main job: train on the training shot, eval on the test shot, OBJ export
+    report = json.loads((work / "eval.json").read_text())
+    rows = {(row["shot"], row["method"]): row for row in report["rows"]}
+    assert ("all", "LBS") in rows and ("all", "soma") in rows
+    lbs, model = rows[("all", "LBS")], rows[("all", "soma")]
+    assert lbs["observations"] == model["observations"] > 1000
+    # the LBS row is the residuals' own size: |B delta| over the visible landmarks
+    assert 1.0 < lbs["mpme_mm"] < 30.0 and model["mpme_mm"] > 0
+    assert model["truth_skin_mean_mm"] is not None and lbs["truth_skin_mean_mm"] is not None
+    assert "MPME" in r.stderr and "LBS" in r.stderr  # the table, last thing on stderr
+    import trimesh
+
+    objs = sorted((work / "export").glob("*/skin_*.obj"))
+    assert len(objs) == len(open_store(work / "bicep_curls_2.residuals.zarr", "residuals").read("features"))
+    mesh = trimesh.load(objs[0], process=False)
+    assert len(mesh.vertices) == len(skin)
+
+
+def test_batch_eval_and_ablations_examples(tiny_subject, tmp_path):
+    """examples/batch_eval.sh and ablations.sh on a pipeline work folder (tiny subject, 3 epochs)."""
+    env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+    work = tmp_path / "work"
+    r = subprocess.run(["bash", str(REPO / "examples/pipeline.sh"), "tiny", str(work)], env=env,
+                       capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = subprocess.run(["bash", str(REPO / "examples/ablations.sh"), str(work), "3"], env=env,
+                       capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stderr[-3000:]
+    report = json.loads((work / "ablations.json").read_text())
+    methods = {row["method"] for row in report["rows"] if row["shot"] == "all"}
+    assert methods == {"LBS", "unet", "linear", "mlp", "no-physics", "no-vector", "no-bi-stretch", "no-vol"}
+    ablations = {row["method"]: row["ablation"] for row in report["rows"] if row["shot"] == "all"}
+    assert ablations["no-physics"] == "physics" and ablations["no-vol"] == "vol"
+
+    models = tmp_path / "models"
+    models.mkdir()
+    for name in ("linear", "mlp"):
+        (models / name).symlink_to(work / "ablations" / name)
+    out = tmp_path / "batch.csv"
+    r = subprocess.run(["bash", str(REPO / "examples/batch_eval.sh"), str(models), str(work / "test.shots"), str(out)],
+                       env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    import csv
+
+    with open(out, newline="") as f:
+        rows = list(csv.DictReader(f))
+    by_method = {(row["shot"], row["method"]): row for row in rows}
+    assert {m for _, m in by_method} == {"LBS", "linear", "mlp"}
+    # the same model scored by ablations.sh and by batch_eval.sh: the same numbers
+    ablation_rows = {(row["shot"], row["method"]): row for row in report["rows"]}
+    assert abs(float(by_method[("all", "mlp")]["mpme_mm"]) - ablation_rows[("all", "mlp")]["mpme_mm"]) < 1e-3
+    assert sum(1 for row in rows if row["method"] == "LBS") == len({row["shot"] for row in rows})

@@ -335,6 +335,59 @@ def test_textured_and_vertex_colour_renders_agree_and_shade_by_lambert():
     )
 
 
+@pytest.mark.parametrize("centre_x", [0.0, 1.75])  # in the middle of the view; cut by the image's right edge
+def test_rendering_only_the_meshs_window_changes_no_pixel(centre_x):
+    """Rasterising, texturing and remapping happen on the window of the canvas the mesh covers; a far small
+    triangle that stretches the window over most of the canvas must leave the sphere's pixels as they were
+    (up to float32 rounding inside OpenCV's rasteriser: one grey level at a few pixels)."""
+    camera = distorted_camera()
+    vertices, faces, corner_uv = uv_sphere([centre_x, 0.3, 0.0], 0.3)
+    pyramid = render.atlas_pyramid(checker_atlas(1024, 16))
+    corner = camera.R.T @ (np.array([-0.9, -0.5, 1.0]) * 3.0 - camera.t)  # near the image's top-left corner
+    far = corner + np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0]])
+    with_far = (np.vstack([vertices, far]), np.vstack([faces, [[len(vertices), len(vertices) + 1, len(vertices) + 2]]]),
+                np.concatenate([corner_uv, np.full((1, 3, 2), 0.5)]))
+    small, large = render._view(vertices, faces, camera), render._view(*with_far[:2], camera)
+    assert small.width * small.height < 0.25 * large.width * large.height
+    alone = render.render_textured(vertices, faces, corner_uv, pyramid, camera)
+    together = render.render_textured(*with_far, pyramid, camera)
+    sphere = np.zeros(alone.shape[:2], bool)
+    sphere[small.box] = True
+    if centre_x > 1.0:
+        assert small.box[1].stop == camera.width and (alone[:, -1] != render.DEFAULT_BACKGROUND).any()
+    difference = np.abs(alone.astype(int) - together)[sphere]
+    assert difference.max() <= 1 and (difference > 0).mean() < 0.005
+    assert np.array_equal(alone[~sphere], np.broadcast_to(render.DEFAULT_BACKGROUND, alone[~sphere].shape))
+    uv_alone, depth_alone, mask_alone = render.render_uv_buffer(vertices, faces, corner_uv, camera, atlas_size=(1024, 1024))
+    uv_together, depth_together, mask_together = render.render_uv_buffer(*with_far, camera, atlas_size=(1024, 1024))
+    assert np.array_equal(mask_alone, mask_together & sphere)
+    assert np.abs(uv_alone - uv_together)[mask_alone].max() < 0.05  # atlas pixels
+    assert np.abs(depth_alone[mask_alone] - depth_together[mask_alone]).max() < 1e-4  # metres
+
+
+def test_packed_trilinear_lookup_agrees_with_the_per_level_gather():
+    """render_textured reads every pixel's two mip levels from one packed image; sample_atlas gathers per
+    level. On ramps (value = level-0 position) both must return the position, edges included."""
+    size = 512
+    columns, rows = np.meshgrid(np.arange(size, dtype=np.float32), np.arange(size // 2, dtype=np.float32))
+    smooth = cv2.GaussianBlur(np.random.default_rng(0).uniform(0, 255, (size // 2, size)).astype(np.float32), (0, 0), 8)
+    pyramid = render.atlas_pyramid(np.dstack([columns, rows, smooth]))
+    rng = np.random.default_rng(1)
+    n = 4000
+    positions = np.column_stack([rng.uniform(-0.5, size - 0.5, n), rng.uniform(-0.5, size // 2 - 0.5, n)]).astype(np.float32)
+    positions[:4] = [[-0.5, -0.5], [size - 0.5, size // 2 - 0.5], [-0.5, 100.0], [300.0, size // 2 - 0.5]]
+    levels = rng.uniform(0.0, len(pyramid) - 1.0, n).astype(np.float32)
+    levels[:8] = [0, 0, len(pyramid) - 1, len(pyramid) - 1, 0.5, 1, 2, 3]
+    gathered = render.sample_atlas(pyramid, positions, levels)
+    packed = render._sample_atlas_image(pyramid, positions[None], levels[None])[0]
+    assert np.abs(packed - gathered).max() < 0.05 * 2 ** levels.max()
+    interior = (levels <= 3) & (positions >= 2**levels[:, None] * 2).all(axis=1) & (positions[:, 0] < size - 2**levels * 2) \
+        & (positions[:, 1] < size // 2 - 2**levels * 2)
+    assert interior.sum() > 1000
+    # remap quantises positions to 1/32 texel of the level; the packed offsets may move the rounding by one step
+    assert np.abs(packed[interior, :2] - positions[interior]).max() < 2 * 2 ** 3 / 32 + 1e-3
+
+
 def test_minified_fine_checker_averages_out_instead_of_aliasing():
     camera = distorted_camera(dist=np.zeros(5))
     vertices, faces, corner_uv = grid_plane(np.array([-0.4, -0.3, 0.0]), np.array([0.8, 0, 0]), np.array([0, 0.8, 0]), n=2)
@@ -368,6 +421,15 @@ def test_degrade_blurs_adds_seeded_noise_and_keeps_the_mean():
     assert np.array_equal(noisy, render.degrade(image, blur_sigma_px=0.0, noise_sigma=3.0, seed=1))
     blurred = render.degrade(image, blur_sigma_px=1.0, noise_sigma=0.0)
     assert 120 < blurred[100, 149, 0] < 160 < blurred[100, 150, 0] < 200
+    # consecutive seeds (consecutive frames of a video) draw unrelated noise; a Generator seeds it too
+    other = render.degrade(image, blur_sigma_px=0.0, noise_sigma=3.0, seed=2)
+    assert abs(np.corrcoef(noisy.ravel().astype(float) - image.ravel(), other.ravel().astype(float) - image.ravel())[0, 1]) < 0.02
+    from_generator = render.degrade(image, blur_sigma_px=0.0, noise_sigma=3.0, seed=np.random.default_rng(5))
+    assert abs(float((from_generator.astype(float) - image).std()) - 3.0) < 0.1
+    # saturation: no wrap-around at 0 and 255
+    extremes = render.degrade(np.array([[0, 255]] * 500, np.uint8), blur_sigma_px=0.0, noise_sigma=5.0, seed=3)
+    assert extremes[:, 0].max() > 0 and extremes[:, 0].min() == 0 and extremes[:, 1].min() < 255 and extremes[:, 1].max() == 255
+    assert extremes[:, 0].mean() < 5 and extremes[:, 1].mean() > 250
     moving = render.degrade(image, blur_sigma_px=0.0, noise_sigma=0.0, motion_blur_px=9, motion_angle_deg=0)
     assert moving[100, 146, 0] > 120 and moving[100, 153, 0] < 200  # smeared along x
     assert np.array_equal(moving[:, :140], image[:, :140])

@@ -14,6 +14,7 @@ import pytest
 
 from soma_cli.capture import camera_model
 from soma_cli.capture.triangulation import (
+    _solve_dlt,
     assign_instances,
     observed_views,
     refine_reprojection,
@@ -102,6 +103,38 @@ def test_dlt_is_sub_millimetre_and_fast(scene):
     print(f"DLT error: median {np.median(error_mm):.3f} mm, p99 {np.percentile(error_mm, 99):.3f} mm")
     assert np.median(error_mm) < 1.0  # 0.3 px is ~0.9 mm across the line of sight at 4 m
     assert np.percentile(error_mm, 99) < 3.0
+
+
+def eigh_dlt(P, points2d):
+    """The textbook DLT, one LAPACK eigen-decomposition of A^T A per point (the reference)."""
+    seen = observed_views(points2d)
+    x = np.where(seen[..., None], points2d, 0.0)
+    w = seen[..., None].astype(float)
+    rows = np.concatenate([(x[..., 0:1] * P[:, None, 2] - P[:, None, 0]) * w,
+                           (x[..., 1:2] * P[:, None, 2] - P[:, None, 1]) * w], axis=0).transpose(1, 0, 2)
+    vectors = np.linalg.eigh(rows.transpose(0, 2, 1) @ rows)[1][:, :, 0]
+    points = vectors[:, :3] / vectors[:, 3:]
+    points[seen.sum(axis=0) < 2] = np.nan
+    return points
+
+
+@pytest.mark.parametrize("outliers", [0.0, 0.05])
+def test_dlt_solver_is_the_smallest_eigenvector(outliers):
+    # the batched inverse iteration (and its eigh fall-back for the points whose two smallest eigenvalues
+    # are close, e.g. with a gross outlier among the views) gives the textbook DLT solution, on both the
+    # shared-cameras path and the per-point-cameras path
+    K, dist, R, t, truth, pixels, _ = make_scene(seed=5, n_points=3000, outliers=outliers)
+    P, undistorted = undistorted_inputs(K, dist, R, t, pixels)
+    expected = eigh_dlt(P, undistorted)
+    shared = triangulate_dlt(P, undistorted)
+    assert np.array_equal(np.isnan(shared), np.isnan(expected))
+    scale = np.maximum(1.0, np.linalg.norm(expected, axis=1))  # gross outliers put some points far away
+    assert np.nanmax(np.linalg.norm(shared - expected, axis=1) / scale) < 1e-9
+    enough = observed_views(undistorted).sum(axis=0) >= 2
+    seen = observed_views(undistorted)[:, enough]
+    per_point = _solve_dlt(np.broadcast_to(P[:, None], (len(P), int(enough.sum()), 3, 4)), undistorted[:, enough],
+                           seen.astype(float))
+    assert np.max(np.linalg.norm(per_point - expected[enough], axis=1) / scale[enough]) < 1e-9
 
 
 def test_noise_free_views_are_exact():

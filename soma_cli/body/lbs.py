@@ -47,8 +47,11 @@ def _time_chunks(n_frames: int, n_points: int):
 def _blend(weights, transforms):
     """(N, J) weights and (t, J, 4, 4) transforms -> (t, N, 3, 4) blended sum_j w_j [R_j t_j]."""
     top = transforms[..., :3, :]
-    blended = weights @ top.reshape(top.shape[0], top.shape[1], 12)  # (t, N, 12) by BLAS, not einsum loops
-    return blended.reshape(top.shape[0], weights.shape[0], 3, 4)
+    t, n_joints = top.shape[0], top.shape[1]
+    # one (N, J) x (J, 12 t) GEMM: a broadcast batched matmul over t was ~8x slower
+    columns = top.reshape(t, n_joints, 12).swapaxes(0, 1).reshape(n_joints, 12 * t)
+    blended = (weights @ columns).reshape(weights.shape[0], t, 12).swapaxes(0, 1)
+    return blended.reshape(t, weights.shape[0], 3, 4)
 
 
 def _inputs(points, weights, transforms):
@@ -158,3 +161,45 @@ def pose_features(local_rotations, rest_local_rotations=None):
         rotations = xp.swapaxes(rest, -1, -2) @ rotations
     relative = rotations - identity_like(rotations)
     return relative.reshape(relative.shape[0], -1)
+
+
+def _quaternion_product(a, b):
+    """Hamilton products of (..., 4) quaternions (w, x, y, z)."""
+    aw, av = a[..., :1], a[..., 1:]
+    bw, bv = b[..., :1], b[..., 1:]
+    return np.concatenate([aw * bw - np.sum(av * bv, axis=-1, keepdims=True),
+                           aw * bv + bw * av + np.cross(av, bv)], axis=-1)
+
+
+def dual_quaternion_skinning(points, weights, transforms):
+    """Dual-quaternion skinning (Kavan et al. 2007), numpy: points (N, 3) canonical, weights (N, J),
+    transforms (T, J, 4, 4) rigid, relative to the bind pose -> posed points (T, N, 3).
+
+    Each joint's [R t] becomes a unit dual quaternion (q, q_e), q_e = 1/2 (0, t) q; every point blends them
+    with its weights after flipping each q into the hemisphere of the point's most weighted joint (q and -q
+    are the same rotation), normalises by |sum w q| and applies the rigid motion that results. Unlike LBS it
+    never shrinks a bent or twisted joint (no candy wrapper): soma synth poses its true flesh this way, so
+    the template's LBS misses what real flesh does and the model has pose correctives to learn."""
+    from soma_cli.body.rotations import matrix_to_quaternion
+
+    points = np.asarray(points, dtype=np.float64)
+    weights = np.asarray(weights, dtype=np.float64)
+    transforms = np.asarray(transforms, dtype=np.float64)
+    real = matrix_to_quaternion(transforms[..., :3, :3])  # (T, J, 4)
+    translation = np.concatenate([np.zeros(transforms.shape[:2] + (1,)), transforms[..., :3, 3]], axis=-1)
+    dual = 0.5 * _quaternion_product(translation, real)
+    dominant = np.argmax(weights, axis=1)  # (N,)
+    out = np.empty((transforms.shape[0], points.shape[0], 3))
+    for chunk in _time_chunks(transforms.shape[0], 3 * weights.shape[0]):
+        q, qe = real[chunk], dual[chunk]  # (t, J, 4)
+        signs = np.sign(np.einsum("tjk,tnk->tnj", q, q[:, dominant]))
+        signs[signs == 0] = 1.0
+        signed = weights[None] * signs  # (t, N, J)
+        b0 = signed @ q  # (t, N, 4)
+        be = signed @ qe
+        norm = np.linalg.norm(b0, axis=-1, keepdims=True)
+        b0, be = b0 / norm, be / norm
+        w0, v0, we, ve = b0[..., :1], b0[..., 1:], be[..., :1], be[..., 1:]
+        rotated = points + 2.0 * np.cross(v0, np.cross(v0, points) + w0 * points)
+        out[chunk] = rotated + 2.0 * (w0 * ve - we * v0 + np.cross(v0, ve))
+    return out

@@ -34,6 +34,9 @@ from soma_cli.errors import InputError
 DISTORTION_SIZES = (4, 5, 8)
 ROTATION_TOLERANCE = 1e-6  # max |R^T R - I| and |det R - 1| accepted for a rotation matrix
 WORLD_UP_AXES = ("y", "z")
+UNDISTORT_MAX_ITERATIONS = 30
+UNDISTORT_BATCH = 8192  # points per batch of `undistort_normalised`
+UNDISTORT_STEP_TOLERANCE = 1e-7  # normalised units, 1e-4 px at f = 1000 px: the error left is ~ its square
 
 
 # --- the data model -----------------------------------------------------------------------------
@@ -268,43 +271,101 @@ def _distort_with_jacobian(xy: np.ndarray, dist: np.ndarray, jacobian: bool):
 
 
 def undistort_normalised(
-    xy_distorted: np.ndarray, dist: np.ndarray, max_iterations: int = 50, tolerance: float = 1e-13
+    xy_distorted: np.ndarray, dist: np.ndarray, max_iterations: int = UNDISTORT_MAX_ITERATIONS,
+    tolerance: float = UNDISTORT_STEP_TOLERANCE,
 ) -> np.ndarray:
     """Invert the lens distortion: distorted normalised coordinates -> undistorted ones.
 
     xy_distorted: (C, N, 2); dist: (C, k) -> (C, N, 2).
-    The model has no closed-form inverse, so this iterates from x = x_d as OpenCV's undistortPoints
-    does, but with Newton steps x <- x - J(x)^-1 (distort(x) - x_d) run until the residual
-    |distort(x) - x_d| is below `tolerance` (normalised units; 1e-13 is ~1e-10 px at f = 1000 px).
-    OpenCV's fixed-point update x <- (x_d - tangential(x)) / radial(x), run for 5 iterations by
-    default, stops short or diverges near the image corners under strong distortion (290 of 3185 grid
-    points of the 640x480 ChArUco tutorial calibration do not converge even in 100 iterations);
-    Newton converges there in a few steps.
+    The model has no closed-form inverse, so this runs Newton's method x <- x - J(x)^-1 (distort(x) - x_d)
+    from x = x_d (J: the 2x2 Jacobian of `distort_normalised`), vectorised over the finite points of all
+    cameras together (each point carries its camera's coefficients), in batches of UNDISTORT_BATCH
+    points so that the temporaries stay in the CPU cache. A point is done when its Newton step is
+    below `tolerance` (normalised units; 1e-7 is 1e-4 px at f = 1000 px): Newton converges
+    quadratically, so the error left after that step is ~ c step^2 with c = |distort''| / 2|distort'|
+    (< 1 for real lenses), ~1e-14 (measured on the benchmark rig: at most 1e-15 from the fully converged
+    inverse). Points that are done leave the batch (compacted once a quarter of it is done), so the
+    stragglers near the image corners cost extra iterations only for themselves; on a typical lens
+    (k1 = -0.12, 1920 x 1080) 97% of the points are done after two Newton steps and all after three.
+    OpenCV's undistortPoints iterates the fixed point x <- (x_d - tangential(x)) / radial(x), 5 times
+    by default: that stops short or diverges near the image corners under strong distortion (290 of
+    3185 grid points of the 640x480 ChArUco tutorial calibration do not converge even in 100
+    iterations); Newton converges there in a few steps.
     Points that do not converge in `max_iterations`, or whose solution lies where the model folds over
     (Jacobian determinant <= 0, so the inverse is not unique), become NaN rather than a wrong answer.
     """
     xy_distorted = np.asarray(xy_distorted, dtype=np.float64)
     _check_cameras_points(xy_distorted, None, "xy_distorted")
-    xy = xy_distorted.copy()
-    missing = ~np.all(np.isfinite(xy_distorted), axis=-1)
-    done = missing.copy()  # missing points need no iterations
-    failed = np.zeros_like(done)
-    for _ in range(max_iterations + 1):
-        distorted, J = _distort_with_jacobian(xy, dist, jacobian=True)
-        residual = distorted - xy_distorted
-        determinant = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-        converged = ~done & (np.max(np.abs(residual), axis=-1) <= tolerance)
-        failed |= converged & ~(determinant > 0)
-        failed |= ~done & ~np.all(np.isfinite(distorted), axis=-1)
-        done |= failed | converged
-        if done.all():
-            break
-        with np.errstate(divide="ignore", invalid="ignore"):
-            step_x = (J[..., 1, 1] * residual[..., 0] - J[..., 0, 1] * residual[..., 1]) / determinant
-            step_y = (J[..., 0, 0] * residual[..., 1] - J[..., 1, 0] * residual[..., 0]) / determinant
-        xy = np.where(done[..., None], xy, xy - np.stack([step_x, step_y], axis=-1))
-    xy[missing | failed | ~done] = np.nan
-    return xy
+    coefficients = distortion_to_8(dist)
+    if coefficients.ndim != 2 or coefficients.shape[0] != xy_distorted.shape[0]:
+        raise ValueError(f"distortion must be (C, k) with C={xy_distorted.shape[0]}, got {np.shape(dist)}")
+    undistorted = np.full(xy_distorted.shape, np.nan)
+    flat = xy_distorted.reshape(-1, 2)
+    found = np.flatnonzero(np.isfinite(flat[:, 0]) & np.isfinite(flat[:, 1]))  # flat (camera, point) index
+    if found.size == 0:
+        return undistorted
+    target = np.ascontiguousarray(np.take(flat, found, axis=0).T)  # (2, M) x_d, y_d
+    # (8, M) the coefficients of each point's camera, row-contiguous (a strided gather is 4x slower)
+    k = np.take(np.ascontiguousarray(coefficients.T), found // xy_distorted.shape[1], axis=1)
+    rational = bool(np.any(coefficients[:, 5:] != 0))            # k4..k6 = 0: skip the denominator
+    solved = np.empty_like(target)
+    # in batches that keep the ~30 temporaries in the CPU cache (3-4x faster than whole arrays)
+    for start in range(0, found.size, UNDISTORT_BATCH):
+        batch = slice(start, start + UNDISTORT_BATCH)
+        solved[:, batch] = _undistort_batch(target[:, batch], k[:, batch], rational, max_iterations, tolerance)
+    undistorted.reshape(-1, 2)[found] = solved.T
+    return undistorted
+
+
+def _undistort_batch(target: np.ndarray, k: np.ndarray, rational: bool, max_iterations: int,
+                     tolerance: float) -> np.ndarray:
+    """Newton's method of `undistort_normalised` on flat arrays: target (2, M) distorted normalised
+    points, k (8, M) their cameras' coefficients -> (2, M) undistorted, NaN where it failed."""
+    solved = np.full(target.shape, np.nan)
+    xy = target.copy()                                           # the iterate, starting at x_d
+    where = np.arange(target.shape[1])                           # column of each iterate in `solved`
+    with np.errstate(all="ignore"):
+        for iteration in range(max_iterations + 1):
+            step, determinant = _newton_step(xy, target, k, rational)
+            xy -= step
+            done = np.maximum(np.abs(step[0]), np.abs(step[1])) <= tolerance
+            n_done = np.count_nonzero(done)
+            if n_done == done.size or iteration == max_iterations:
+                ok = done & (determinant > 0)
+                solved[:, where[ok]] = xy[:, ok]
+                return solved
+            if 4 * n_done >= done.size:  # compact: drop the points that are done (and those gone to inf/NaN)
+                ok = done & (determinant > 0)
+                solved[:, where[ok]] = xy[:, ok]
+                keep = ~done & np.all(np.isfinite(xy), axis=0)
+                where, xy, target, k = where[keep], xy[:, keep], target[:, keep], k[:, keep]
+    return solved
+
+
+def _newton_step(xy: np.ndarray, target: np.ndarray, k: np.ndarray, rational: bool):
+    """One Newton step for distort(x) = target: xy, target (2, M), k (8, M) -> (step (2, M) to subtract,
+    Jacobian determinant (M,)). The same model and derivatives as `_distort_with_jacobian`, on flat
+    per-point arrays (each point carries its camera's coefficients)."""
+    k1, k2, p1, p2, k3, k4, k5, k6 = k
+    x, y = xy
+    x2, y2, xy_ = x * x, y * y, x * y
+    r2 = x2 + y2
+    numerator = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    d_numerator = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+    if rational:
+        denominator = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        radial = numerator / denominator
+        g = (d_numerator - radial * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / denominator
+    else:
+        radial, g = numerator, d_numerator
+    residual_x = x * radial + 2 * p1 * xy_ + p2 * (r2 + 2 * x2) - target[0]
+    residual_y = y * radial + p1 * (r2 + 2 * y2) + 2 * p2 * xy_ - target[1]
+    a = radial + 2 * x2 * g + 2 * p1 * y + 6 * p2 * x          # d x_d / d x
+    b = 2 * xy_ * g + 2 * p1 * x + 2 * p2 * y                  # d x_d / d y = d y_d / d x
+    d = radial + 2 * y2 * g + 6 * p1 * y + 2 * p2 * x          # d y_d / d y
+    determinant = a * d - b * b
+    step = np.stack([d * residual_x - b * residual_y, a * residual_y - b * residual_x]) / determinant
+    return step, determinant
 
 
 def world_to_camera(points_world: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -92,28 +92,94 @@ def _solve_dlt(projections: np.ndarray, points2d: np.ndarray, weights: np.ndarra
     with no NaN where weights > 0; weights: (V, N), 0 = view not used -> (N, 3).
     Each view gives the rows w (x P_3 - P_1) and w (y P_3 - P_2) of A, so A X = 0 for the homogeneous
     point X. The minimiser of |A X| with |X| = 1 is the eigenvector of the smallest eigenvalue of the
-    4x4 normal matrix A^T A (batched matmul of the stacked (N, 2V, 4) rows, then batched `eigh`),
-    in blocks of points so the temporaries stay bounded. A solution at infinity (|X_4| tiny) is NaN.
+    4x4 normal matrix A^T A (`_smallest_eigenvectors`), in blocks of points so the temporaries stay
+    bounded. A solution at infinity (|X_4| tiny) is NaN.
+    With the same cameras for every point, A^T A is not built from the rows: one view adds
+        w^2 [(x^2 + y^2) P_3 P_3^T - x (P_3 P_1^T + P_1 P_3^T) - y (P_3 P_2^T + P_2 P_3^T) + P_1 P_1^T + P_2 P_2^T],
+    four constant 4x4 matrices per camera weighted by (w^2 (x^2 + y^2), -w^2 x, -w^2 y, w^2), so all
+    the normal matrices are one (N, 4V) x (4V, 16) matrix product.
     """
     n_views, n_points = points2d.shape[:2]
     points = np.empty((n_points, 3))
+    shared = projections.shape[1] == 1
+    if shared:
+        P = projections[:, 0]
+        P1, P2, P3 = P[:, 0, :], P[:, 1, :], P[:, 2, :]
+        outer = lambda a, b: a[:, :, None] * b[:, None, :]  # noqa: E731 - (V, 4) x (V, 4) -> (V, 4, 4)
+        basis = np.stack([outer(P3, P3), -(outer(P3, P1) + outer(P1, P3)), -(outer(P3, P2) + outer(P2, P3)),
+                          outer(P1, P1) + outer(P2, P2)], axis=1).reshape(4 * n_views, 16)  # (4V, 16)
     block = max(1, _DLT_BLOCK_ROWS // max(n_views, 1))
     for start in range(0, n_points, block):
         stop = min(n_points, start + block)
-        P = projections[:, start:stop] if projections.shape[1] > 1 else projections
         w = weights[:, start:stop, None]
         x = np.where(w > 0, points2d[:, start:stop], 0.0)
-        rows_x = (x[..., 0:1] * P[..., 2, :] - P[..., 0, :]) * w  # (V, n, 4)
-        rows_y = (x[..., 1:2] * P[..., 2, :] - P[..., 1, :]) * w
-        rows = np.concatenate([rows_x, rows_y], axis=0).transpose(1, 0, 2)  # (n, 2V, 4)
-        normal = np.matmul(rows.transpose(0, 2, 1), rows)  # (n, 4, 4)
-        _, eigenvectors = np.linalg.eigh(normal)
-        homogeneous = eigenvectors[:, :, 0]
+        if shared:
+            w2 = w[..., 0] ** 2  # (V, n)
+            features = np.stack([w2 * (x[..., 0] ** 2 + x[..., 1] ** 2), w2 * x[..., 0], w2 * x[..., 1], w2], axis=2)
+            normal = (features.transpose(1, 0, 2).reshape(stop - start, 4 * n_views) @ basis).reshape(-1, 4, 4)
+        else:
+            P = projections[:, start:stop]
+            rows_x = (x[..., 0:1] * P[..., 2, :] - P[..., 0, :]) * w  # (V, n, 4)
+            rows_y = (x[..., 1:2] * P[..., 2, :] - P[..., 1, :]) * w
+            rows = np.concatenate([rows_x, rows_y], axis=0).transpose(1, 0, 2)  # (n, 2V, 4)
+            normal = np.matmul(rows.transpose(0, 2, 1), rows)  # (n, 4, 4)
+        homogeneous = _smallest_eigenvectors(normal)
         h = homogeneous[:, 3:4]
         scale = np.max(np.abs(homogeneous), axis=1, keepdims=True)
         with np.errstate(divide="ignore", invalid="ignore"):
             points[start:stop] = np.where(np.abs(h) > 1e-12 * scale, homogeneous[:, :3] / h, np.nan)
     return points
+
+
+def _smallest_eigenvectors(normal: np.ndarray) -> np.ndarray:
+    """The eigenvector of the smallest eigenvalue of each symmetric positive semi-definite 4x4 matrix.
+
+    normal: (n, 4, 4) -> (n, 4), scaled to max |component| = 1 (the sign is arbitrary).
+    Inverse iteration, written out on the ten distinct entries so that it is vectorised over the
+    matrices (numpy's batched `eigh` calls LAPACK once per matrix, ~4 us each, ~20x this): factor
+    M + delta I = L D L^T once (delta = 1e-12 trace M keeps it positive definite despite rounding),
+    then v <- (M + delta I)^-1 v, rescaled, three times from v = (1, 1, 1, 1). Each solve shrinks the
+    other eigenvectors' share by (lambda_1 + delta) / (lambda_j + delta): for a DLT of consistent views
+    lambda_1 comes from the detection noise and lambda_2 from the geometry, a ratio of ~1e-6 or less,
+    so three solves leave the eigenvector exact to rounding. Where the last solve still changed v by
+    more than 1e-10 (the two smallest eigenvalues are close: a gross outlier among the views, or
+    nearly parallel rays), `numpy.linalg.eigh` decides for those matrices alone.
+    """
+    m = normal.reshape(-1, 16)
+    m11, m12, m13, m14 = m[:, 0], m[:, 1], m[:, 2], m[:, 3]
+    m22, m23, m24 = m[:, 5], m[:, 6], m[:, 7]
+    m33, m34, m44 = m[:, 10], m[:, 11], m[:, 15]
+    delta = 1e-12 * (m11 + m22 + m33 + m44)
+    tiny = np.finfo(np.float64).tiny
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        # L D L^T, L unit lower triangular
+        d1 = np.maximum(m11 + delta, tiny)
+        l21, l31, l41 = m12 / d1, m13 / d1, m14 / d1
+        d2 = np.maximum(m22 + delta - l21 * m12, tiny)
+        a32, a42 = m23 - l31 * m12, m24 - l41 * m12
+        l32, l42 = a32 / d2, a42 / d2
+        d3 = np.maximum(m33 + delta - l31 * m13 - l32 * a32, tiny)
+        a43 = m34 - l41 * m13 - l42 * a32
+        l43 = a43 / d3
+        d4 = np.maximum(m44 + delta - l41 * m14 - l42 * a42 - l43 * a43, tiny)
+        v = np.ones((4, m.shape[0]))
+        for _ in range(3):
+            previous = v
+            v1, v2, v3, v4 = v
+            z2 = v2 - l21 * v1                                  # forward: L z = v
+            z3 = v3 - l31 * v1 - l32 * z2
+            z4 = v4 - l41 * v1 - l42 * z2 - l43 * z3
+            v4 = z4 / d4                                        # back: L^T v = D^-1 z
+            v3 = z3 / d3 - l43 * v4
+            v2 = z2 / d2 - l32 * v3 - l42 * v4
+            v1 = v1 / d1 - l21 * v2 - l31 * v3 - l41 * v4
+            v = np.stack([v1, v2, v3, v4])
+            v /= np.max(np.abs(v), axis=0)
+    unsettled = np.flatnonzero(~(np.max(np.abs(v - previous), axis=0) <= 1e-10))
+    if unsettled.size:
+        exact = np.linalg.eigh(normal.reshape(-1, 4, 4)[unsettled])[1][:, :, 0]
+        v[:, unsettled] = (exact / np.max(np.abs(exact), axis=1, keepdims=True)).T
+    return v.T
 
 
 def triangulate_dlt(

@@ -53,8 +53,16 @@ def detect(
     threshold_windows: str = typer.Option(
         "13", "--threshold-windows", metavar="PX[,PX...]",
         help="Adaptive-threshold window sizes in pixels, odd and evenly spaced. One window (13) suits "
-             "sharp markers of 20-200 px; blurry footage and smaller markers give 5-15% more detections with "
-             "two or three (7,15, or 3,13,23 as OpenCV's default), at 1.6-2x the time."),
+             "sharp markers of 20-200 px; blurry footage and smaller markers give a few percent more "
+             "detections with two or three (7,15, or 3,13,23 as OpenCV's default), at 1.6-2x the time "
+             "(16 px markers: 298 instead of 282 of 300; the tiny subject: 91.8% of the easy markers "
+             "instead of 90.9% with 7,15)."),
+    corner_refinement: str = typer.Option(
+        "edges", "--corner-refinement", metavar="edges|none",
+        help="edges: sub-pixel corners from straight-line fits to the marker's four outer edges, and ids "
+             "read again from them (see Detection). none: OpenCV's detections as they are (its ids and "
+             "integer contour corners, ~0.5 px inside the edges, quality unknown), e.g. to reproduce "
+             "OpenCV's or a peer's numbers."),
     max_gap: int = typer.Option(
         2, "--max-gap", metavar="FRAMES", min=0,
         help="Fill dropouts of a marker of at most this many frames in each camera by linear "
@@ -94,23 +102,32 @@ def detect(
     size that differs from the calibration's, or a file that is not a video: one error line, exit 2,
     no store.
 
-    Detection. OpenCV's ArUco detector finds the markers and decodes their ids,
-    with parameters for small markers: one adaptive-threshold window of 13 px
-    (OpenCV's default tries 3, 13 and 23 px) and a minimum marker perimeter of 2% of
-    the larger image side (OpenCV: 3%, which misses 16 px markers seen at an angle).
-    On sharp renders of 300 markers in a 1920x1080 frame this finds 300 of 30 px
-    markers (OpenCV's defaults: 295) in 0.6 of the time, and 286 of 20 px markers
-    (OpenCV: 249); blurry footage and markers under 20 px gain 5-15% more with
-    `--threshold-windows 7,15` or `3,13,23`, at 1.6-2x the time. `--inverted` also finds white-on-black markers. Corners are then refined to sub-pixel
-    precision by fitting a straight line to each of the four outer edges of the black square
-    (sub-pixel edge points from the image gradient across the edge) and intersecting them: OpenCV's
-    own corners lie ~0.8 px inside the marker, these ~0.05-0.1 px from the truth on sharp synthetic
-    frames.
+    Detection. OpenCV's ArUco detector finds candidate markers, with parameters for small markers: one
+    adaptive-threshold window of 13 px (OpenCV's default tries 3, 13 and 23 px) and a minimum marker
+    perimeter of 2% of the larger image side (OpenCV: 3%, which misses 16 px markers seen at an angle).
+    Corners are then refined to sub-pixel precision by fitting a straight line to each of the four outer
+    edges of the black square (sub-pixel edge points from the image gradient across the edge) and
+    intersecting them: OpenCV's own corners lie ~0.5-0.8 px inside the marker, these ~0.05-0.1 px from
+    the truth on sharp synthetic frames. Then the id of every candidate, those OpenCV identified and
+    those it rejected, is read again from the refined corners: each cell's brightness between the black
+    border and the white quiet zone, and the dictionary id that best explains all cells, kept only when
+    it is clearly better than every other id (soft decoding; OpenCV reads its cells from its inaccurate
+    corners and takes any exact pattern, so it rejects small markers it could read and misreads others
+    as another valid id). A near miss is read again from slightly shifted and scaled corners, and kept
+    when two of those readings agree. On 300 rendered markers in a 1920x1080 frame this finds 299 of 20
+    px markers, 282 of 16 px ones and 253 of blurred 25 px ones (OpenCV's defaults: 253, 59 and 182),
+    no wrong ids, in ~0.6 of the defaults' time; on the synthetic subjects' videos it finds 90.9%
+    (tiny) and 85.3% (demo) of the easy markers with 0.19% and 0.21% wrong ids (OpenCV's reading with
+    the same parameters: 80.6% and 72.6%, with 1.96% and 1.79% wrong), at 1.8x its time. Blurry
+    footage and markers under 20 px gain a few percent more with `--threshold-windows 7,15` or
+    `3,13,23`, at 1.6-2x the time. `--inverted` also finds white-on-black markers.
+    `--corner-refinement none` gives OpenCV's detections as they are (its ids and integer contour
+    corners, as OpenCV's own tests expect them; on its tutorial photos within 1 px of its gold corners).
 
     Quality. Each corner gets a quality in [0, 1], 1 / (1 + (e / 0.25 px)^2), where e is the RMS
     distance of the edge points of the two sides meeting at the corner from their fitted lines (how
     straight and sharp the edges are: blur, noise, occlusion, creases): 0.5 at e = 0.25 px. 0 means
-    the refinement failed and the corner is OpenCV's.
+    the refinement failed and the corner is OpenCV's; NaN (unknown) with `--corner-refinement none`.
 
     Suit. With `--suit`, marker m of the suit is landmark 4 m + c (c: OpenCV's corner order). A
     detected id that the suit does not carry is kept with marker -1; an id the suit prints more than
@@ -160,7 +177,8 @@ def detect(
         return
     _detect_videos(camera_inputs, rig_cameras, full_rig, calibration, out, force=force, resume=resume,
                    suit_path=suit, dictionary=dictionary, inverted=inverted, windows=threshold_windows,
-                   max_gap=max_gap, fps=fps, workers=workers, scheduler=scheduler, task_frames=task_frames)
+                   corner_refinement=corner_refinement, max_gap=max_gap, fps=fps, workers=workers,
+                   scheduler=scheduler, task_frames=task_frames)
 
 
 # --- inputs ----------------------------------------------------------------------------------------
@@ -296,8 +314,17 @@ def _frame_rate(option: float | None, stream_rates: list, rig_cameras, what: str
 # --- detection -------------------------------------------------------------------------------------
 
 
-def _settings(dictionary: str | None, suit, inverted: bool, windows: str):
-    from soma_cli.capture.detection import DEFAULT_DICTIONARY, DetectorSettings, predefined_dictionary_names
+def _settings(dictionary: str | None, suit, inverted: bool, windows: str, corner_refinement: str = "edges"):
+    from soma_cli.capture.detection import (
+        CORNER_REFINEMENTS,
+        DEFAULT_DICTIONARY,
+        DetectorSettings,
+        predefined_dictionary_names,
+    )
+
+    if corner_refinement not in CORNER_REFINEMENTS:
+        raise InputError(f"--corner-refinement must be one of {', '.join(CORNER_REFINEMENTS)}; "
+                         f"got {corner_refinement!r}")
 
     try:
         sizes = tuple(int(w) for w in windows.replace(" ", "").split(",") if w)
@@ -316,13 +343,14 @@ def _settings(dictionary: str | None, suit, inverted: bool, windows: str):
     if name.lower().endswith((".yml", ".yaml", ".json", ".xml")) or Path(name).is_file():
         bits = _read_custom_dictionary(Path(name))
         return DetectorSettings(dictionary=Path(name).name, threshold_windows=sizes, inverted=inverted,
-                                custom_bits=bits)
+                                corner_refinement=corner_refinement, custom_bits=bits)
     known = predefined_dictionary_names()
     canonical = {_canonical_name(k): k for k in known}
     if _canonical_name(name) not in canonical:
         raise InputError(f"--dictionary {name!r} is not an OpenCV dictionary name ({', '.join(known[:6])} ...) "
                          "or an existing dictionary file")
-    return DetectorSettings(dictionary=canonical[_canonical_name(name)], threshold_windows=sizes, inverted=inverted)
+    return DetectorSettings(dictionary=canonical[_canonical_name(name)], threshold_windows=sizes, inverted=inverted,
+                            corner_refinement=corner_refinement)
 
 
 def _canonical_name(name: str) -> str:
@@ -370,7 +398,7 @@ def _describe_inputs(camera_inputs) -> list:
 
 
 def _detect_videos(camera_inputs, rig_cameras, full_rig, calibration, out, *, force, resume, suit_path, dictionary,
-                   inverted, windows, max_gap, fps, workers, scheduler, task_frames) -> None:
+                   inverted, windows, corner_refinement="edges", max_gap, fps, workers, scheduler, task_frames) -> None:
     import hashlib
     import json
 
@@ -382,7 +410,7 @@ def _detect_videos(camera_inputs, rig_cameras, full_rig, calibration, out, *, fo
     from soma_cli.formats.cameras import cameras_to_json_dict
     from soma_cli.formats.manifest import emit
     from soma_cli.formats.store import create_store
-    from soma_cli.formats.video import open_video
+    from soma_cli.formats.video import check_same_first_frame, open_video
     from soma_cli.runtime.parallel import run_tasks
 
     suit = None
@@ -390,7 +418,7 @@ def _detect_videos(camera_inputs, rig_cameras, full_rig, calibration, out, *, fo
         from soma_cli.formats.suit import load_suit
 
         suit = load_suit(suit_path)
-    settings = _settings(dictionary, suit, inverted, windows)
+    settings = _settings(dictionary, suit, inverted, windows, corner_refinement)
     try:
         detector = MarkerDetector(settings)
     except ValueError as error:
@@ -408,6 +436,7 @@ def _detect_videos(camera_inputs, rig_cameras, full_rig, calibration, out, *, fo
             raise InputError(f"{path}: frames are {source.width}x{source.height} but camera {camera.name} of "
                              f"{calibration} is {camera.width}x{camera.height}; give the calibration of these videos")
         sources.append(source)
+    check_same_first_frame(sources)
     counts = [s.frame_count for s in sources]
     n_frames = max(counts)
     if len(set(counts)) > 1:

@@ -121,7 +121,8 @@ def residuals(
     attrs = {"fps": track_fps, "shot": shot_name, "joint_names": joint_names,
              "track_frames": [alignment.track_start, alignment.track_stop], "motion": str(motion),
              "motion_fps": shot_motion.fps, "motion_offset": int(offset), "resampled": bool(alignment.resampled),
-             "bvh_units_m": units_m, "n_landmarks": int(n_landmarks)}
+             "bvh_units_m": units_m, "n_landmarks": int(n_landmarks),
+             "canonical_digest": template_digest(canonical)}
     histogram = np.zeros(core.HISTOGRAM_BINS, dtype=np.int64)
     visible = 0
     with create_store(out, "residuals", force=force, inputs=[source, canonical_path, motion], attrs=attrs) as writer:
@@ -165,6 +166,16 @@ def residuals(
          median_delta_mm=None if math.isnan(median_mm) else round(median_mm, 3))
 
 
+def template_digest(canonical_store) -> str:
+    """The digest of the canonical template (soma_cli.model.checkpoint.canonical_digest), recorded so that
+    soma train can refuse residuals made with another subject's template that happens to share the suit and
+    the skeleton."""
+    from soma_cli.formats.residual_source import canonical_arrays
+    from soma_cli.model.checkpoint import canonical_digest
+
+    return canonical_digest(canonical_arrays(canonical_store))
+
+
 def _fps(value, source: Path) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
         raise InputError(f"{source}: attribute fps is {value!r}; expected the frame rate in Hz (a positive number)")
@@ -183,10 +194,18 @@ def read_motion_on_bind_skeleton(motion: Path, units_m: float, bvh_units: str, j
     """Read a BVH motion in metres and check that it is on the bind skeleton (names, parents, count, OFFSETs
     within `tolerance`, the root's position-channel axes excepted): InputError naming the first mismatch,
     with a --bvh-units hint when another unit would match. Shared by soma residuals and soma infer."""
-    from soma_cli.body import residuals as core
     from soma_cli.formats.bvh import read_bvh
 
-    shot_motion = read_bvh(motion)
+    return check_motion_on_bind_skeleton(read_bvh(motion), motion, units_m, bvh_units, joint_names, parents,
+                                         bind_offsets, tolerance, canonical_path)
+
+
+def check_motion_on_bind_skeleton(shot_motion, motion: Path, units_m: float, bvh_units: str, joint_names, parents,
+                                  bind_offsets, tolerance: float, canonical_path: Path):
+    """`read_motion_on_bind_skeleton` for a motion already read (in file units; its frames may be none, as
+    for the header of a streamed file) -> the motion in metres."""
+    from soma_cli.body import residuals as core
+
     raw_offsets = shot_motion.skeleton.offsets
     shot_motion = shot_motion.scaled(units_m)
     skeleton = shot_motion.skeleton

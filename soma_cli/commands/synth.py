@@ -16,24 +16,27 @@ from soma_cli.runtime import log
 def synth(
     out: Path = typer.Argument(..., help="The subject folder to create.", show_default=False),
     preset: str = typer.Option("demo", "--preset", "-p",
-                               help="tiny (tests: ~2,500 vertices, 60 big markers, 6 cameras, 2 short shots), "
-                                    "demo (one performance of each of the ten exercises per split, 16 cameras) or "
-                                    "studio (paper scale: full body, 2,310 markers, 120 cameras; no videos by "
-                                    "default)."),
+                               help="tiny (tests: 2,500 vertices, 120 markers of 3 cm, 6 upper-body cameras, "
+                                    "bicep curls in a training and a test round of 5 s), demo (6,000 vertices, 110 "
+                                    "markers of 3.5 cm, 12 cameras, curls and squats in a training and a test round "
+                                    "of 6.5 s) or studio (paper scale: full body, 2,310 markers, 120 cameras, all "
+                                    "ten exercises; no videos)."),
     seed: int = typer.Option(0, "--seed", help="Seed of every random choice: the same seed gives the same subject."),
     workers: Optional[int] = typer.Option(None, "--workers", "-j", min=1,
                                           help="Rendering processes (default: the CPUs this process may use)."),
     no_render: bool = typer.Option(False, "--no-render", help="Write everything but the videos."),
     preview: bool = typer.Option(False, "--preview", help="Also write preview.png, a contact sheet of every camera."),
     duration: Optional[float] = typer.Option(None, "--duration", min=0.5,
-                                             help="Seconds per shot (default: the preset's; 2.4 s for tiny and demo)."),
+                                             help="Seconds per shot (default: the preset's: 5 s tiny, 6.5 s demo and studio)."),
     force: bool = typer.Option(False, "--force", help="Replace OUT if it exists."),
 ) -> None:
     """Build a complete synthetic subject in the folder OUT: the MakeHuman body (CC0) rigged with a
     31-joint CMU skeleton in a T-pose bind shape, muscle and bone layers and individual muscles, an ArUco
     marker suit (xatlas atlas, markers drawn in 3D tangent space), a calibrated studio, the paper's
-    exercises as BVH motions (the motion.bvh of a shot carries a markerless-mocap error; the true motion is
-    in truth/), a pose-driven true soft-tissue deformation with a per-shot load, rendered videos (one per
+    exercises as BVH motions (the motion.bvh of a shot carries a mocap error of 0.25 deg per joint, jitter
+    plus a slow bias; the true motion is in truth/), a pose-driven true soft-tissue deformation (muscle
+    bellies bulging with joint angle and the shot's load, flesh ridges beside the creases, and flesh posed
+    by dual-quaternion skinning with diffused weights: the pose correctives LBS lacks), rendered videos (one per
     camera per shot, MJPG AVI) and the truth store truth/truth.zarr (true landmarks, per-camera visibility
     and 2D corners, true canonical residuals and displacements, marker -> muscle assignment).
 
@@ -67,7 +70,13 @@ def synth(
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
-    meta_name = out.name
+    # subject.json names the folder it is written for, set before the rename: a kill between the two would
+    # leave a finished subject named after the partial folder
+    from soma_cli.formats.subject import load_subject, write_subject_json
+
+    fixed = load_subject(partial).meta
+    fixed["name"] = out.name
+    write_subject_json(partial, {k: v for k, v in fixed.items() if k not in ("format", "version")})
     if out.exists():
         aside = out.parent / f".{out.name}.old"
         shutil.rmtree(aside, ignore_errors=True)
@@ -76,11 +85,5 @@ def synth(
         shutil.rmtree(aside, ignore_errors=True)
     else:
         partial.rename(out)
-    # subject.json names the folder it was written in
-    from soma_cli.formats.subject import load_subject, write_subject_json
-
-    fixed = load_subject(out).meta
-    fixed["name"] = meta_name
-    write_subject_json(out, {k: v for k, v in fixed.items() if k not in ("format", "version")})
     log.info(f"synth: {out} done in {time.perf_counter() - started:.0f} s")
     emit("subject", out, preset=preset, seed=seed, shots=len(meta["shots"]), **meta["counts"])

@@ -24,6 +24,7 @@ from soma_cli.formats.textfile import read_text_file, write_text_atomic
 FORMAT_NAME = "soma-annotation"
 FORMAT_VERSION = 1
 SOURCES = ("detected", "manual")
+MAX_INTEGER = (1 << 31) - 1  # instances and atlas sizes are stored as 32/64-bit integers and compared as floats
 
 ANNOTATION_JSON_FIELDS = """
 An annotation JSON file says where the suit's ArUco markers lie in the texture atlas of the bind scan
@@ -131,6 +132,8 @@ def load_annotation(path: str | Path, partial: bool = False) -> Annotation:
         document = json.loads(text, parse_constant=_refuse_constant)
     except json.JSONDecodeError as error:
         raise InputError(f"{source}:{error.lineno}: not valid JSON: {error.msg} (column {error.colno})") from None
+    except ValueError as error:  # an integer of more than 4300 digits
+        raise InputError(f"{source}: not valid JSON: {error}") from None
     except _Problem as problem:
         raise InputError(f"{source}: {problem}") from None
     except RecursionError:
@@ -230,6 +233,14 @@ def annotation_from_json_dict(document, source: str, partial: bool = False) -> A
 # --- fields -------------------------------------------------------------------------------------
 
 
+def _finite(number) -> bool:
+    """math.isfinite, False for an integer too large for a float."""
+    try:
+        return math.isfinite(number)
+    except OverflowError:
+        return False
+
+
 def _refuse_constant(name: str):
     raise _Problem(f"{name} is not a number soma accepts (all numbers must be finite)")
 
@@ -257,7 +268,7 @@ def _atlas(atlas, required: bool) -> tuple[str | None, int | None, int | None]:
     width, height = atlas.get("width"), atlas.get("height")
     if not required and width is None and height is None:
         return path, None, None
-    return path, _integer(width, "atlas.width", 1), _integer(height, "atlas.height", 1)
+    return path, _integer(width, "atlas.width", 1, MAX_INTEGER), _integer(height, "atlas.height", 1, MAX_INTEGER)
 
 
 def _dictionary(name) -> str:
@@ -274,7 +285,7 @@ def _key(entry, n_ids: int, dictionary: str) -> tuple[int, int]:
         if field not in entry:
             raise _Problem(f"missing \"{field}\"")
     marker_id = _integer(entry["id"], f"\"id\" (a {dictionary} id)", 0, n_ids - 1)
-    return marker_id, _integer(entry["instance"], "\"instance\"", 0)
+    return marker_id, _integer(entry["instance"], "\"instance\"", 0, MAX_INTEGER)
 
 
 def _marker(entry: dict, partial: bool, width: int | None, height: int | None) -> tuple[np.ndarray, bool]:
@@ -293,7 +304,7 @@ def _marker(entry: dict, partial: bool, width: int | None, height: int | None) -
         if corner is None and partial:
             continue
         if not isinstance(corner, list) or len(corner) != 2 \
-                or not all(type(c) in (int, float) and math.isfinite(c) for c in corner):
+                or not all(type(c) in (int, float) and _finite(c) for c in corner):
             raise _Problem(f"corner {index} must be [x, y], two finite numbers, got {_describe(corner)}")
         x, y = float(corner[0]), float(corner[1])
         if width is not None and not (-0.5 <= x <= width - 0.5 and -0.5 <= y <= height - 0.5):

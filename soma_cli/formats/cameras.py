@@ -110,6 +110,7 @@ __doc__ = f"{__doc__}\nCameras JSON\n{CAMERAS_JSON_FIELDS}\nCamera calibrations 
 
 _TOML_CAMERA_KEYS = ("matrix", "distortions", "rotation", "translation", "size")
 _OPENCV_ONE_CHANNEL_TYPES = ("u", "c", "w", "s", "i", "f", "d", "h")
+_MAX_IMAGE_SIDE = (1 << 31) - 1  # OpenCV's image sizes are 32-bit
 _LARGE_TRANSLATION_M = 50.0  # a studio is smaller: bigger translations suggest millimetres
 
 
@@ -212,6 +213,8 @@ def _parse_json(text: str, source: str):
         raise InputError(f"{source}:{error.lineno}: not valid JSON: {error.msg} (column {error.colno})") from None
     except RecursionError:
         raise InputError(f"{source}: JSON nested too deeply") from None
+    except ValueError as error:  # an integer of more than 4300 digits
+        raise InputError(f"{source}: not valid JSON: {error}") from None
 
 
 def _parse_world(world, source: str) -> str | None:
@@ -388,7 +391,7 @@ def _camera_from_opencv(storage, name: str, default_size: tuple[int, int] | None
     else:
         if not (width_node.isInt() and height_node.isInt()):
             raise _Problem("image_width and image_height must both be integers")
-        width, height = int(width_node.real()), int(height_node.real())
+        width, height = _image_size([int(width_node.real()), int(height_node.real())], "image_width, image_height")
     R_node_given = not storage.getNode("R").empty()
     T_node_given = not storage.getNode("T").empty()
     if R_node_given != T_node_given:
@@ -482,8 +485,9 @@ def _image_size(value, what: str) -> tuple[int, int]:
         else:  # Pose2Sim writes sizes as floats (1088.0)
             number = _number(item, what)
             size = int(number) if number == int(number) else 0
-        if size <= 0:
-            raise _Problem(f"\"{what}\" must be two positive whole numbers of pixels, got {_describe(value)}")
+        if not 0 < size <= _MAX_IMAGE_SIDE:
+            raise _Problem(f"\"{what}\" must be two positive whole numbers of pixels (at most {_MAX_IMAGE_SIDE}), "
+                           f"got {_describe(value)}")
         sizes.append(size)
     return sizes[0], sizes[1]
 

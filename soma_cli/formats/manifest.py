@@ -61,7 +61,7 @@ def read_stdin_manifests(stream=None) -> list[dict]:
             continue
         try:
             record = json.loads(line)
-        except json.JSONDecodeError:
+        except (ValueError, RecursionError):  # not JSON, an integer of over 4300 digits, nesting too deep
             raise InputError(f"stdin line {number}: not a JSON manifest line ({line[:60]!r}); "
                              "pipe the output of a soma command, or pass the input as an argument") from None
         if not isinstance(record, dict) or not isinstance(record.get("kind"), str) \

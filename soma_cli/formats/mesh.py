@@ -34,7 +34,7 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(f"{path}: mesh has non-finite vertex coordinates")
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise InputError(f"{path}: face index out of range (mesh has {len(vertices)} vertices)")
-    return vertices, faces
+    return vertices, faces.astype(np.int32)
 
 
 def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -59,7 +59,8 @@ def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
                 idx = [i - 1 if i > 0 else n + i for i in idx]  # OBJ is 1-based; negative = relative
                 for k in range(1, len(idx) - 1):
                     faces.append([idx[0], idx[k], idx[k + 1]])
-    return np.asarray(vertices, dtype=np.float64).reshape(-1, 3), np.asarray(faces, dtype=np.int32).reshape(-1, 3)
+    # int64 here: an index too large for int32 must reach read_mesh's range check, not overflow
+    return np.asarray(vertices, dtype=np.float64).reshape(-1, 3), _indices(faces, path)
 
 
 def read_obj_uv(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -93,13 +94,23 @@ def read_obj_uv(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
                 raise InputError(f"{path}:{number}: malformed line") from None
     V = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     UV = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-    F = np.asarray(faces, dtype=np.int32).reshape(-1, 3)
-    FT = np.asarray(uv_faces, dtype=np.int32).reshape(-1, 3)
+    F = _indices(faces, path)
+    FT = _indices(uv_faces, path)
     if len(F) == 0:
         raise InputError(f"{path}: mesh has no faces")
     if F.min() < 0 or F.max() >= len(V) or FT.min() < 0 or FT.max() >= len(UV):
         raise InputError(f"{path}: face index out of range")
-    return V, F, UV, FT
+    if not (np.isfinite(V).all() and np.isfinite(UV).all()):
+        raise InputError(f"{path}: mesh has non-finite vertex or texture coordinates")
+    return V, F.astype(np.int32), UV, FT.astype(np.int32)
+
+
+def _indices(rows: list, path: Path) -> np.ndarray:
+    """Face index rows -> (F, 3) int64; an index beyond int64 is out of range like any other."""
+    try:
+        return np.asarray(rows, dtype=np.int64).reshape(-1, 3)
+    except OverflowError:
+        raise InputError(f"{path}: face index out of range") from None
 
 
 def _read_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -107,9 +118,12 @@ def _read_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
     try:
         mesh = trimesh.load(path, process=False, maintain_order=True, force="mesh")
+        vertices = np.asarray(mesh.vertices, dtype=np.float64).reshape(-1, 3)
+        faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
     except Exception as err:  # trimesh raises many types on malformed files
-        raise InputError(f"{path}: cannot read PLY: {err}") from None
-    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int32)
+        first = " ".join(str(err).split())[:200] or type(err).__name__
+        raise InputError(f"{path}: cannot read PLY: {first}") from None
+    return vertices, faces
 
 
 def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray, *, normals: np.ndarray | None = None,

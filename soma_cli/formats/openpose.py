@@ -142,6 +142,8 @@ def _first_person(path: Path) -> list | None:
         raise InputError(f"{path}: not a text file; expected OpenPose JSON") from None
     except json.JSONDecodeError as error:
         raise InputError(f"{path}:{error.lineno}: not valid JSON ({error.msg})") from None
+    except (ValueError, RecursionError) as error:  # an integer of over 4300 digits; nesting too deep
+        raise InputError(f"{path}: not valid JSON ({' '.join(str(error).split())[:120]})") from None
     if not isinstance(record, dict) or not isinstance(record.get("people"), list):
         raise InputError(f"{path}: not OpenPose JSON (no 'people' list)")
     if not record["people"]:

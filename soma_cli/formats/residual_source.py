@@ -32,8 +32,9 @@ def canonical_arrays(store) -> dict[str, np.ndarray]:
 def residuals_mismatch(store, canonical_store) -> str | None:
     """Why residuals store `store` was not made with canonical store `canonical_store`, or None.
 
-    Checks the landmark count (delta's L against p_bind's), the joint names (attribute joint_names of both)
-    and the pose-feature width 9 (J - 1)."""
+    Checks the landmark count (delta's L against p_bind's), the joint names (attribute joint_names of both),
+    the pose-feature width 9 (J - 1) and, when the store records it (attribute canonical_digest), the digest
+    of the template it was made with."""
     n_landmarks = int(store["delta"].shape[1])
     bound = int(canonical_store["p_bind"].shape[0])
     if n_landmarks != bound:
@@ -49,6 +50,14 @@ def residuals_mismatch(store, canonical_store) -> str | None:
     n_features = int(store["features"].shape[1])
     if n_features != 9 * (len(bind_names) - 1):
         return f"{n_features} pose features, {len(bind_names)} joints need {9 * (len(bind_names) - 1)}"
+    made_with = store.attrs.get("canonical_digest")  # written by soma residuals; absent in older stores
+    if isinstance(made_with, str):
+        from soma_cli.model.checkpoint import canonical_digest
+
+        found = canonical_digest(canonical_arrays(canonical_store))
+        if made_with != found:
+            return (f"made with another canonical template (digest {made_with[:12]}; {canonical_store.path} is "
+                    f"{found[:12]}): another subject's, or another binding of this one")
     return None
 
 

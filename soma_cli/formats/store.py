@@ -10,10 +10,12 @@ that opens as complete, and two writers of the same output never mix (the second
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import os
 import shutil
 import sys
+import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -143,7 +145,8 @@ SCHEMAS: dict[str, StoreSchema] = {
         "inverse residual). Frame i is frame track_frames[0] + i of the tracks store. Further attributes soma "
         "residuals writes: track_frames ([start, stop) in the tracks store), motion (the BVH path), motion_fps, "
         "motion_offset (the motion frame at track frame 0), resampled (the motion was resampled to the tracks' "
-        "rate), bvh_units_m, n_landmarks, visible_fraction, median_delta_mm.",
+        "rate), bvh_units_m, n_landmarks, visible_fraction, median_delta_mm, canonical_digest (of the canonical "
+        "template used: soma train refuses residuals of another template).",
         {
             "pose6d": _a("float32", ["T", "J", 6], "local joint rotations of the BVH, continuous 6D (first two "
                                                    "columns of R)"),
@@ -209,6 +212,10 @@ def _check_kind(kind: str) -> StoreSchema:
     return SCHEMAS[kind]
 
 
+# File-system refusals of a write (no space, quota, file too large, read-only, no permission): the user's to fix
+_WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM)
+
+
 def _sidecar(path: Path, suffix: str) -> Path:
     return path.parent / f".{path.name}.{suffix}"
 
@@ -227,14 +234,24 @@ class Lock:
 
     def acquire(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+        while True:
+            fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise InputError(f"{self.path.parent / self.path.name[1:-5]}: another soma process is writing "
+                                 "this output now; wait for it or choose another --out") from None
+            # A holder unlinks the file as it releases the lock: a lock won on the unlinked file guards nothing
+            # (the next writer creates a new file and locks that one too). Only the file at the path counts.
+            try:
+                current = os.path.samestat(os.fstat(fd), os.stat(self.path))
+            except FileNotFoundError:
+                current = False
+            if current:
+                self._fd = fd
+                return
             os.close(fd)
-            raise InputError(f"{self.path.parent / self.path.name[1:-5]}: another soma process is writing this "
-                             "output now; wait for it or choose another --out") from None
-        self._fd = fd
 
     def release(self) -> None:
         if self._fd is not None:
@@ -297,8 +314,12 @@ class StoreWriter:
                     "soma_fingerprint": fingerprint,
                     **(attrs or {}),
                 })
-        except BaseException:
+        except BaseException as error:
+            if not self.resumed:  # a store begun here is not kept (a resumed one stays for the next --resume)
+                _remove_tree(self.partial)
             self.lock.release()
+            if isinstance(error, OSError) and error.errno in _WRITE_ERRNOS:
+                raise self._write_error(error) from error
             raise
 
     # -- writing -----------------------------------------------------------------------------------
@@ -306,8 +327,10 @@ class StoreWriter:
     def attrs(self):
         return self.group.attrs
 
-    def create_array(self, name: str, shape, *, chunks=None, fill_value=None, dtype=None, data=None):
-        """Create (or, when resuming, reopen) array `name`, dtype from the schema unless given."""
+    def create_array(self, name: str, shape, *, chunks=None, fill_value=None, dtype=None, data=None,
+                     compressors="auto"):
+        """Create (or, when resuming, reopen) array `name`, dtype from the schema unless given; `compressors`
+        as zarr's create_array takes them ("auto": zarr's default)."""
         spec = self.schema.arrays.get(name)
         dtype = dtype or (spec.dtype if spec else None)
         if dtype is None:
@@ -322,7 +345,7 @@ class StoreWriter:
             fill_value = np.nan if np.dtype(dtype).kind == "f" else 0
         arr = self.group.create_array(name, shape=shape, dtype=dtype,
                                       chunks=chunks if chunks is not None else "auto",
-                                      fill_value=fill_value, overwrite=True)
+                                      fill_value=fill_value, compressors=compressors, overwrite=True)
         if data is not None:
             arr[...] = data
         return arr
@@ -348,7 +371,7 @@ class StoreWriter:
 
     def abort(self) -> None:
         if not self.resume:
-            shutil.rmtree(self.partial, ignore_errors=True)
+            _remove_tree(self.partial)
 
     def __enter__(self):
         return self
@@ -358,14 +381,38 @@ class StoreWriter:
             if exc_type is None:
                 try:
                     self.commit()
-                except BaseException:
+                except BaseException as error:
                     self.abort()
+                    if isinstance(error, OSError) and error.errno in _WRITE_ERRNOS:
+                        raise self._write_error(error) from error
                     raise
             else:
                 self.abort()
+                if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:
+                    raise self._write_error(exc) from exc
         finally:
             self.lock.release()
         return False
+
+    def _write_error(self, error: OSError) -> InputError:
+        """The one-line error for a write that the file system refused (full disk, quota, read-only...)."""
+        kept = self.resume and self.partial.exists()
+        where = f"the unfinished store is kept as {self.partial} for --resume" if kept else \
+            "nothing was left behind"
+        what_to_do = "free space or choose another --out" if error.errno in (errno.ENOSPC, errno.EDQUOT) else \
+            "choose an --out where this user may write"
+        return InputError(f"{self.path}: cannot write the store: {error.strerror or error}; {where}; {what_to_do}")
+
+
+def _remove_tree(path: Path, attempts: int = 20) -> None:
+    """Remove a partial store for good. When one chunk write of an array assignment fails, zarr's other writes
+    of the same assignment may still be landing (they run in zarr's I/O threads) and recreate folders right
+    after a first removal; so remove, wait a moment, and remove again until nothing comes back."""
+    for _ in range(attempts):
+        shutil.rmtree(path, ignore_errors=True)
+        time.sleep(0.01)
+        if not os.path.lexists(path):
+            return
 
 
 def create_store(path, kind: str, *, force: bool = False, resume: bool = False, inputs=(), attrs=None,

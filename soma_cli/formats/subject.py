@@ -125,7 +125,7 @@ def load_subject(root: str | Path) -> Subject:
                          "the files one by one")
     try:
         meta = json.loads(index.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+    except (OSError, ValueError, RecursionError) as err:  # ValueError: bad UTF-8, bad JSON, 4300+ digits
         raise InputError(f"{index}: not valid JSON ({err})") from None
     if not isinstance(meta, dict) or meta.get("format") != SUBJECT_FORMAT:
         raise InputError(f"{index}: not a soma subject index (format must be {SUBJECT_FORMAT!r})")
@@ -159,7 +159,7 @@ def load_skin_weights(path: str | Path, joint_names=None) -> tuple[np.ndarray, l
     path = Path(path)
     try:
         doc = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+    except (OSError, ValueError, RecursionError) as err:  # ValueError: bad UTF-8, bad JSON, 4300+ digits
         raise InputError(f"{path}: cannot read skin weights JSON ({err})") from None
     if not isinstance(doc, dict) or doc.get("format") != SKIN_WEIGHTS_FORMAT:
         raise InputError(f"{path}: not a skin weights file (format must be {SKIN_WEIGHTS_FORMAT!r})")
@@ -167,8 +167,14 @@ def load_skin_weights(path: str | Path, joint_names=None) -> tuple[np.ndarray, l
         n = int(doc["n_vertices"])
         names = [str(j) for j in doc["joints"]]
         entries = doc["weights"]
-    except (KeyError, TypeError, ValueError) as err:
+    except (KeyError, TypeError, ValueError, OverflowError) as err:
         raise InputError(f"{path}: missing or bad field ({err})") from None
+    if not isinstance(entries, dict) or not all(isinstance(pairs, list) for pairs in entries.values()):
+        raise InputError(f"{path}: \"weights\" must be an object of joint name: [[vertex, weight], ...]")
+    # every vertex needs a weight, so a count above the number of pairs is wrong (and is not allocated)
+    if not 0 < n <= sum(len(pairs) for pairs in entries.values()):
+        raise InputError(f"{path}: n_vertices is {n}, but the file gives "
+                         f"{sum(len(pairs) for pairs in entries.values())} weights; every vertex needs one")
     order = list(joint_names) if joint_names is not None else names
     column = {name: k for k, name in enumerate(order)}
     W = np.zeros((n, len(order)))
@@ -177,7 +183,7 @@ def load_skin_weights(path: str | Path, joint_names=None) -> tuple[np.ndarray, l
             raise InputError(f"{path}: joint {name!r} is not in the skeleton ({len(order)} joints)")
         try:
             arr = np.asarray(pairs, dtype=np.float64).reshape(-1, 2)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise InputError(f"{path}: joint {name!r}: weights must be [vertex, weight] pairs") from None
         idx = arr[:, 0].astype(np.int64)
         if len(idx) and (idx.min() < 0 or idx.max() >= n or not np.isfinite(arr[:, 1]).all()):

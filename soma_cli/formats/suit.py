@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from soma_cli.errors import InputError
-from soma_cli.formats.textfile import write_text_atomic
+from soma_cli.formats.textfile import read_text_file, write_text_atomic
 
 FORMAT = "soma-suit"
 VERSION = 1
@@ -131,35 +131,37 @@ def load_suit(path: str | Path) -> Suit:
     """Read and validate a suit file. Raises InputError('FILE: ...; what to do') on any problem."""
     path = Path(path)
     name = str(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError(f"{name}: no such suit file") from None
-    except OSError as err:
-        raise InputError(f"{name}: cannot read the suit file ({err.strerror})") from None
+    if not path.exists():
+        raise InputError(f"{name}: no such suit file")
+    text = read_text_file(path, "a suit file", "suit JSON")
     try:
         record = json.loads(text)
     except json.JSONDecodeError as err:
         raise InputError(f"{name}:{err.lineno}: not valid JSON ({err.msg})") from None
+    except ValueError as err:  # an integer of more than 4300 digits
+        raise InputError(f"{name}: not valid JSON ({err})") from None
+    except RecursionError:
+        raise InputError(f"{name}: JSON nested too deeply; is this a suit file?") from None
     if not isinstance(record, dict):
         raise InputError(f"{name}: a suit file is a JSON object, got {type(record).__name__}")
     if record.get("format") != FORMAT:
-        raise InputError(f"{name}: 'format' must be {FORMAT!r}, got {record.get('format')!r}; is this a suit file?")
+        raise InputError(f"{name}: 'format' must be {FORMAT!r}, got {_short(record.get('format'))}; "
+                         "is this a suit file?")
     version = record.get("version")
     if not _is_int(version) or version < 1:
-        raise InputError(f"{name}: 'version' must be a positive integer, got {version!r}")
+        raise InputError(f"{name}: 'version' must be a positive integer, got {_short(version)}")
     if version > VERSION:
         raise InputError(f"{name}: suit format version {version} is newer than this soma reads ({VERSION}); "
                          "upgrade soma")
     dictionary = record.get("dictionary")
-    if dictionary not in DICTIONARY_SIZES:
-        raise InputError(f"{name}: unknown 'dictionary' {dictionary!r}; use an OpenCV name such as 'DICT_4X4_1000'")
+    if not isinstance(dictionary, str) or dictionary not in DICTIONARY_SIZES:
+        raise InputError(f"{name}: unknown 'dictionary' {_short(dictionary)}; use an OpenCV name such as 'DICT_4X4_1000'")
     size = record.get("marker_size_m")
-    if not _is_number(size) or not math.isfinite(size) or size <= 0:
-        raise InputError(f"{name}: 'marker_size_m' must be a positive number of metres, got {size!r}")
+    if not _is_finite(size) or size <= 0:
+        raise InputError(f"{name}: 'marker_size_m' must be a positive number of metres, got {_short(size)}")
     quiet = record.get("quiet_zone_cells", 1)
     if not _is_int(quiet) or quiet < 0:
-        raise InputError(f"{name}: 'quiet_zone_cells' must be an integer >= 0, got {quiet!r}")
+        raise InputError(f"{name}: 'quiet_zone_cells' must be an integer >= 0, got {_short(quiet)}")
 
     markers = record.get("markers")
     if not isinstance(markers, list) or not markers:
@@ -174,13 +176,16 @@ def load_suit(path: str | Path) -> Suit:
             if field not in marker:
                 raise InputError(f"{name}: marker {index}: missing field {field!r}")
             if not _is_int(marker[field]):
-                raise InputError(f"{name}: marker {index}: {field!r} must be an integer, got {marker[field]!r}")
+                raise InputError(f"{name}: marker {index}: {field!r} must be an integer, got "
+                                 f"{_short(marker[field])}")
+            if not -_INT64_LIMIT <= marker[field] < _INT64_LIMIT:
+                raise InputError(f"{name}: marker {index}: {field!r} {_short(marker[field])} is out of range")
         ids[index], instances[index] = marker["id"], marker["instance"]
         if "position" in marker:
             position = marker["position"]
-            if (not isinstance(position, list) or len(position) != 3 or not all(_is_number(c) for c in position)
-                    or not all(math.isfinite(c) for c in position)):
-                raise InputError(f"{name}: marker {index}: 'position' must be [x, y, z] in metres, got {position!r}")
+            if not isinstance(position, list) or len(position) != 3 or not all(_is_finite(c) for c in position):
+                raise InputError(f"{name}: marker {index}: 'position' must be [x, y, z] in metres, got "
+                                 f"{_short(position)}")
             positions[index] = position
     _check_markers(name, dictionary, ids, instances)
 
@@ -191,13 +196,15 @@ def load_suit(path: str | Path) -> Suit:
             raise InputError(f"{name}: 'atlas' must be an object with 'width', 'height' and 'image'")
         for field in ("width", "height"):
             if not _is_int(block.get(field)) or block[field] <= 0:
-                raise InputError(f"{name}: atlas: {field!r} must be a positive integer, got {block.get(field)!r}")
+                raise InputError(f"{name}: atlas: {field!r} must be a positive integer, got "
+                                 f"{_short(block.get(field))}")
         if not isinstance(block.get("image"), str) or not block["image"]:
-            raise InputError(f"{name}: atlas: 'image' must be the atlas image's path, got {block.get('image')!r}")
+            raise InputError(f"{name}: atlas: 'image' must be the atlas image's path, got "
+                             f"{_short(block.get('image'))}")
         atlas = SuitAtlas(block["width"], block["height"], block["image"])
     mesh = record.get("mesh")
     if mesh is not None and (not isinstance(mesh, str) or not mesh):
-        raise InputError(f"{name}: 'mesh' must be a path, got {mesh!r}")
+        raise InputError(f"{name}: 'mesh' must be a path, got {_short(mesh)}")
     has_position = ~np.isnan(positions[:, 0])
     if has_position.any() and not has_position.all():
         raise InputError(f"{name}: marker {int(np.argmin(has_position))}: 'position' missing; give it for every "
@@ -234,6 +241,24 @@ def _is_int(value) -> bool:
 
 def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+_INT64_LIMIT = 1 << 63
+
+
+def _is_finite(value) -> bool:
+    """A number that is finite as a float (an integer too large for a float is not)."""
+    if not _is_number(value):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
+def _short(value, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def marker_index(suit: Suit) -> dict[tuple[int, int], int]:

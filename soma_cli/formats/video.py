@@ -22,6 +22,7 @@ middle of a stream (a corrupt image file, a damaged video packet) is skipped, co
 
 from __future__ import annotations
 
+import os
 import re
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -30,6 +31,10 @@ import numpy as np
 
 from soma_cli.errors import InputError
 from soma_cli.runtime import log
+
+# FFmpeg (inside OpenCV) prints its own lines about damaged files and packets on stderr, which would break
+# soma's one-line errors; soma reports unreadable files and frames itself. Read when OpenCV first opens a video.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 DEFAULT_CODECS = {".mkv": "FFV1", ".avi": "MJPG"}
@@ -172,6 +177,53 @@ def _natural_key(path: Path) -> tuple:
     return tuple(int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name))
 
 
+def _frame_numbers(files: list[Path]) -> list[int] | None:
+    """The frame number of every file (the last number in its name), or None when the names are not one
+    numbered sequence (a name without a number, a number used twice)."""
+    numbers = []
+    for file in files:
+        found = re.findall(r"\d+", file.stem)
+        if not found:
+            return None
+        numbers.append(int(found[-1]))
+    return numbers if len(set(numbers)) == len(numbers) else None
+
+
+def _check_frame_numbers(folder: Path, files: list[Path]) -> None:
+    """Frame t of an image folder is its t-th file: a file missing from a numbered sequence (frame_0007.png
+    gone) would shift every later frame of the camera against the other cameras, so such a gap is refused.
+    Names that are not one numbered sequence are not checked."""
+    numbers = _frame_numbers(files)
+    if numbers is None:
+        return
+    ordered = sorted(numbers)
+    gaps = [(a, b) for a, b in zip(ordered, ordered[1:]) if b - a > 1]
+    if gaps:
+        missing = sum(b - a - 1 for a, b in gaps)
+        first = f"{gaps[0][0] + 1}" if gaps[0][1] - gaps[0][0] == 2 else f"{gaps[0][0] + 1}..{gaps[0][1] - 1}"
+        raise InputError(f"{folder}: {missing} frame file(s) missing from its numbered sequence {ordered[0]}.."
+                         f"{ordered[-1]} (first: frame {first}); frames are taken in file order, so a missing file "
+                         "would shift every later frame against the other cameras: restore it (an unreadable "
+                         "file is skipped and reported) or renumber the files")
+
+
+def check_same_first_frame(sources: list[FrameSource]) -> None:
+    """Numbered image folders of several cameras must start at the same frame number: a camera whose first
+    files are missing would have its frame 0 at another instant than the others (every frame shifted).
+    InputError naming the cameras; folders that are not numbered sequences, and videos, are not checked."""
+    firsts = {}
+    for source in sources:
+        numbers = _frame_numbers(source._files) if source.kind == "images" else None
+        if numbers:
+            firsts[source.path] = min(numbers)
+    if len(set(firsts.values())) > 1:
+        earliest = min(firsts.values())
+        late = [path for path, first in firsts.items() if first != earliest]
+        raise InputError(f"{late[0]}: its image files start at frame {firsts[late[0]]}, other cameras' at frame "
+                         f"{earliest}; frames are taken in file order, so its frames would be shifted against "
+                         "theirs: restore the missing first frames or renumber the files")
+
+
 def open_video(path: str | Path, *, fps: float | None = None) -> FrameSource:
     """Open a camera stream: a video file or a folder of images (sorted by name, numbers in names compared
     as numbers). fps: the frame rate of an image folder (videos carry their own; given here it overrides).
@@ -186,6 +238,7 @@ def open_video(path: str | Path, *, fps: float | None = None) -> FrameSource:
         files = sorted((p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key)
         if not files:
             raise InputError(f"{path}: the folder holds no images ({', '.join(IMAGE_SUFFIXES)}); give a folder of frames")
+        _check_frame_numbers(path, files)
         for file in files:
             first = cv2.imread(str(file), cv2.IMREAD_COLOR)
             if first is not None:
@@ -197,9 +250,15 @@ def open_video(path: str | Path, *, fps: float | None = None) -> FrameSource:
             raise InputError(
                 f"{path}: OpenCV cannot open this file as a video; give a video (e.g. .mkv, .avi, .mp4) or a folder of images"
             )
-        ok, first = capture.read()
-        if not ok or first is None:
-            raise InputError(f"{path}: the video has no decodable frame")
+        first = None
+        for _ in range(_MAX_CONSECUTIVE_FAILURES):  # a damaged first frame is one corrupt frame, not the video
+            ok, image = capture.read()
+            if ok and image is not None:
+                first = image
+                break
+        if first is None:
+            raise InputError(f"{path}: none of its first {_MAX_CONSECUTIVE_FAILURES} frames can be decoded; is it "
+                             "a damaged or empty video?")
         frame_count = int(round(capture.get(cv2.CAP_PROP_FRAME_COUNT)))
         video_fps = capture.get(cv2.CAP_PROP_FPS)
     finally:

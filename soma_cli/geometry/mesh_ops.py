@@ -50,9 +50,9 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     vertices = np.asarray(vertices, dtype=np.float64)
     v0, v1, v2 = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
     fn = np.cross(v1 - v0, v2 - v0)  # length = 2 * area: the weighting comes for free
-    n = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
+    # each face's normal added to its three corners (bincount: ~3x faster than np.add.at)
+    corners = np.asarray(faces).T.reshape(-1)
+    n = np.stack([np.bincount(corners, weights=np.tile(fn[:, d], 3), minlength=len(vertices)) for d in range(3)], axis=1)
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
 

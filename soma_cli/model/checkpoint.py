@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,7 +34,8 @@ OPTIMIZER_TENSORS_FILE = "optimizer.safetensors"
 OPTIMIZER_JSON_FILE = "optimizer.json"
 STATE_FILE = "state.json"
 MODEL_FORMAT = "soma-model"
-MODEL_FORMAT_VERSION = 1
+MODEL_FORMAT_VERSION = 2  # 2: the output layer predicts centimetres (networks.OUTPUT_UNIT_M)
+MAX_WIDTH = 1 << 16  # hidden widths: the paper's are 512 and 1024
 PICKLE_SUFFIXES = (".pt", ".pth", ".pkl", ".pickle", ".bin", ".ckpt")
 
 
@@ -87,34 +89,60 @@ class ModelConfig:
             raise InputError(f"{source}: unknown model config field(s) {', '.join(unknown)}")
         config = cls(**body)
         problems = []
-        if config.architecture not in ARCHITECTURES:
-            problems.append(f"architecture {config.architecture!r} is not one of {', '.join(ARCHITECTURES)}")
+        if not isinstance(config.architecture, str) or config.architecture not in ARCHITECTURES:
+            problems.append(f"architecture {_short(config.architecture)} is not one of {', '.join(ARCHITECTURES)}")
         if not (isinstance(config.joint_names, list) and all(isinstance(n, str) for n in config.joint_names)
                 and len(config.joint_names) >= 2):
             problems.append("joint_names must be a list of at least 2 names")
-        elif config.n_features != 9 * (len(config.joint_names) - 1):
-            problems.append(f"n_features {config.n_features} != 9 x ({len(config.joint_names)} joints - 1)")
-        if not isinstance(config.n_vertices, int) or isinstance(config.n_vertices, bool) or config.n_vertices < 3:
-            problems.append(f"n_vertices must be an integer >= 3, got {config.n_vertices!r}")
+        elif not _is_int(config.n_features) or config.n_features != 9 * (len(config.joint_names) - 1):
+            problems.append(f"n_features {_short(config.n_features)} != 9 x ({len(config.joint_names)} joints - 1)")
+        if not _is_int(config.n_vertices) or config.n_vertices < 3:
+            problems.append(f"n_vertices must be an integer >= 3, got {_short(config.n_vertices)}")
         if not (isinstance(config.widths, list) and len(config.widths) == 3
-                and all(isinstance(w, int) and w > 0 for w in config.widths)):
-            problems.append(f"widths must be 3 positive integers, got {config.widths!r}")
-        if not isinstance(config.dropout, (int, float)) or not 0 <= config.dropout < 1:
-            problems.append(f"dropout must be in [0, 1), got {config.dropout!r}")
-        if config.ablation not in ABLATIONS:
-            problems.append(f"ablation {config.ablation!r} is not one of {', '.join(ABLATIONS)}")
+                and all(_is_int(w) and 0 < w <= MAX_WIDTH for w in config.widths)):
+            problems.append(f"widths must be 3 integers from 1 to {MAX_WIDTH}, got {_short(config.widths)}")
+        if isinstance(config.dropout, bool) or not isinstance(config.dropout, (int, float)) \
+                or not 0 <= config.dropout < 1:
+            problems.append(f"dropout must be in [0, 1), got {_short(config.dropout)}")
+        if not isinstance(config.ablation, str) or config.ablation not in ABLATIONS:
+            problems.append(f"ablation {_short(config.ablation)} is not one of {', '.join(ABLATIONS)}")
         if not isinstance(config.canonical_digest, str) or len(config.canonical_digest) != 64:
             problems.append("canonical_digest must be a sha256 hex digest")
+        if not isinstance(config.training, dict):
+            problems.append(f"training must be an object (the training record), got {_short(config.training)}")
         if not isinstance(config.loss_weights, dict):
             problems.append("loss_weights must be an object of name: weight")
         else:
-            try:
-                LossWeights.from_dict(config.loss_weights)
-            except ValueError as err:
-                problems.append(str(err))
+            bad = [name for name, value in config.loss_weights.items() if not _is_finite_number(value)]
+            if bad:
+                problems.append(f"loss weight {_short(bad[0])} must be a finite number >= 0, got "
+                                f"{_short(config.loss_weights[bad[0]])}")
+            else:
+                try:
+                    LossWeights.from_dict({name: float(value) for name, value in config.loss_weights.items()})
+                except ValueError as err:
+                    problems.append(str(err))
         if problems:
             raise InputError(f"{source}: {problems[0]}")
         return config
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_finite_number(value) -> bool:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an integer too large for a float
+        return False
+
+
+def _short(value, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def canonical_digest(arrays: dict) -> str:
@@ -137,6 +165,10 @@ def canonical_digest(arrays: dict) -> str:
 
 def check_canonical(config: ModelConfig, arrays: dict, source: str = "canonical store") -> None:
     """Raise InputError unless `arrays` are the template the model was trained on."""
+    n_vertices = int(np.asarray(arrays["skin"]).shape[0]) if "skin" in arrays else None
+    if n_vertices is not None and n_vertices != config.n_vertices:
+        raise InputError(f"{source}: the template has {n_vertices} vertices, the model {config.n_vertices}; use the "
+                         "template the model was trained on or retrain the model")
     found = canonical_digest(arrays)
     if found != config.canonical_digest:
         raise InputError(f"{source}: this canonical template (digest {found[:12]}) is not the one the model was "
@@ -178,6 +210,8 @@ def _read_json(path: Path):
         raise InputError(f"{path}: cannot read: {err}") from None
     except json.JSONDecodeError as err:
         raise InputError(f"{path}:{err.lineno}: not valid JSON: {err.msg}") from None
+    except (ValueError, RecursionError) as err:  # an integer of over 4300 digits; nesting too deep
+        raise InputError(f"{path}: not valid JSON: {' '.join(str(err).split())[:120]}") from None
 
 
 def _save_tensors(path: Path, tensors: dict) -> None:
@@ -209,6 +243,12 @@ def _load_tensors(path: Path) -> dict:
 
 def _load_state_dict(module, tensors: dict, path: Path) -> None:
     """Load `tensors` into `module` after checking names, shapes and dtypes exactly (InputError otherwise)."""
+    _check_tensors(module, tensors, path)
+    module.load_state_dict(tensors, strict=True)
+
+
+def _check_tensors(module, tensors: dict, path: Path) -> None:
+    """InputError unless `tensors` has exactly the names, shapes and dtypes of `module`'s state dict."""
     expected = module.state_dict()
     missing = sorted(set(expected) - set(tensors))
     extra = sorted(set(tensors) - set(expected))
@@ -221,7 +261,6 @@ def _load_state_dict(module, tensors: dict, path: Path) -> None:
         if tuple(got.shape) != tuple(want.shape) or got.dtype != want.dtype:
             raise InputError(f"{path}: tensor {name} is {tuple(got.shape)} {got.dtype}, the config needs "
                              f"{tuple(want.shape)} {want.dtype}")
-    module.load_state_dict(tensors, strict=True)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -248,10 +287,17 @@ def load_config(directory) -> ModelConfig:
 def load_model(directory, device="cpu"):
     """Read a model folder -> (SomaModel in eval mode on `device`, ModelConfig). Raises InputError on any
     problem: missing or invalid config, weights that are not safetensors, or tensors that do not fit."""
+    import torch
+
     directory = Path(directory)
     config = load_config(directory)
     path = directory / WEIGHTS_FILE
     tensors = _load_tensors(path)
+    # The tensors are checked against a model without storage first: a config that asks for a huge network
+    # next to small weights is refused before anything of its size is allocated.
+    with torch.device("meta"):
+        shapes_only = build_model(config)
+    _check_tensors(shapes_only, tensors, path)
     model = build_model(config)
     _load_state_dict(model, tensors, path)
     return model.to(device).eval(), config

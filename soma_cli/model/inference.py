@@ -16,9 +16,12 @@ skin weights of its bound triangle: the layers share one rig (paper section 4), 
 triangle that carries the displacement keeps each muscle vertex moving with the surface patch it follows.
 
 Work is done `batch_size` frames at a time (`predict_batches`), so a command can stream a long motion
-into a predictions store with bounded memory. Speed: each layer is one linear_blend_skinning call, so the
-same blended transforms are computed three times per frame (the skinning costs ~2/3 of a frame at
-N = 13,380, J = 31); lbs.py keeps its blend private.
+into a predictions store with bounded memory. Speed (`posed_layers`; benchmarks/infer_speed.py): the three
+layers share one rig, so the blended transforms sum_j w_j [R_j t_j] are computed once per frame for all of
+them, one (12, J) @ (J, N) matrix product per frame, and applied coordinate-major ((frames, 3, N)
+buffers: every elementwise step runs over N contiguous floats; on (frames, N, 3) memory the same steps run
+~7x slower), LBS_CHUNK frames at a time so that the chunk's blended transforms stay in cache. The two output
+layers of the networks dominate what is left.
 """
 
 from __future__ import annotations
@@ -28,10 +31,10 @@ from typing import Iterator
 import numpy as np
 import torch
 
-from soma_cli.body.lbs import linear_blend_skinning
 from soma_cli.model.networks import skin_displacement
 
 PREDICTION_BATCH = 128
+LBS_CHUNK = 16  # frames per blended-transform chunk on a CPU: (16, 12, N) floats, ~9 MB at N = 12,262
 LAYER_KEYS = ("d_musc", "d_res", "skin", "muscle", "bone")
 
 
@@ -51,8 +54,69 @@ def muscle_binding(canonical: dict):
     return np.asarray(canonical["muscle_vertices"], np.float64), corners, bary, weights
 
 
+def posed_layers(transforms, weights, layers, chunk: int | None = None) -> list:
+    """Eq. (LBS) of several point sets on one rig, the blended transforms computed once for all of them.
+
+    transforms: (T, J, 4, 4) relative to the bind pose; weights: (N, J); layers: a sequence of
+    (rest (N, 3), displacement (T, N, 3) or None) -> a list of (T, N, 3) float32 tensors, one per layer,
+    sum_j w_j (R_j (rest + displacement) + t_j). Tensors (float32, on the transforms' device) or arrays.
+    chunk: frames blended at a time (default LBS_CHUNK on a CPU, all frames elsewhere).
+
+    Per frame, A[k, i, n] = sum_j T[j, i, k] w[n, j] (k = 0..2 the rotation columns, 3 the translation) is
+    one (12, J) @ (J, N) product (on a CPU: the same product whatever the chunk or batch, so a frame's
+    result does not depend on the frames it came with), and posed[i, n] = A[3, i, n] + sum_k A[k, i, n] p[k, n]
+    three fused multiply-adds over coordinate-major buffers, a chunk of frames at a time.
+    """
+    transforms = torch.as_tensor(transforms, dtype=torch.float32)
+    device = transforms.device
+    weights = torch.as_tensor(weights, dtype=torch.float32, device=device)
+    if transforms.ndim != 4 or weights.ndim != 2 or tuple(transforms.shape[1:]) != (weights.shape[1], 4, 4):
+        raise ValueError(f"transforms (T, J, 4, 4) and weights (N, J) do not agree: {tuple(transforms.shape)}, "
+                         f"{tuple(weights.shape)}")
+    n_frames, n_joints, n_points = int(transforms.shape[0]), int(transforms.shape[1]), int(weights.shape[0])
+    on_cpu = device.type == "cpu"
+    if chunk is None:
+        chunk = LBS_CHUNK if on_cpu else max(1, n_frames)
+    weights_t = weights.T.contiguous()  # (J, N)
+    # (T, 12, J): [f, 3 k + i, j] = T[f, j, i, k]
+    columns = transforms[:, :, :3, :].permute(0, 3, 2, 1).reshape(n_frames, 12, n_joints)
+    rests, displacements, outputs = [], [], []
+    for rest, displacement in layers:
+        rest = torch.as_tensor(rest, dtype=torch.float32, device=device)
+        if rest.shape != (n_points, 3):
+            raise ValueError(f"rest points must be ({n_points}, 3), got {tuple(rest.shape)}")
+        if displacement is not None:
+            displacement = torch.as_tensor(displacement, dtype=torch.float32, device=device)
+            if displacement.shape != (n_frames, n_points, 3):
+                raise ValueError(f"displacements must be ({n_frames}, {n_points}, 3), got {tuple(displacement.shape)}")
+        rests.append(rest.T.contiguous())  # (3, N)
+        displacements.append(displacement)
+        outputs.append(torch.empty((n_frames, n_points, 3), dtype=torch.float32, device=device))
+    points = torch.empty((min(chunk, n_frames), 3, n_points), dtype=torch.float32, device=device)
+    posed = torch.empty_like(points)
+    blended = torch.empty((min(chunk, n_frames), 12, n_points), dtype=torch.float32, device=device)
+    for start in range(0, n_frames, chunk):
+        stop = min(start + chunk, n_frames)
+        count = stop - start
+        if on_cpu:  # a frame at a time: faster than one (12 count, J) product here, and batch-independent
+            for f in range(count):
+                torch.mm(columns[start + f], weights_t, out=blended[f])
+        else:
+            torch.matmul(columns[start:stop], weights_t, out=blended[:count])
+        a = blended[:count].view(count, 4, 3, n_points)
+        for rest, displacement, output in zip(rests, displacements, outputs):
+            if displacement is None:
+                p = rest[None]  # (1, 3, N), the same for every frame
+            else:
+                p = torch.add(rest, displacement[start:stop].transpose(1, 2), out=points[:count])
+            result = torch.addcmul(a[:, 3], a[:, 0], p[:, 0:1], out=posed[:count])
+            result.addcmul_(a[:, 1], p[:, 1:2]).addcmul_(a[:, 2], p[:, 2:3])
+            output[start:stop].copy_(result.transpose(1, 2))
+    return outputs
+
+
 class _Template:
-    """The canonical arrays as tensors on the inference device."""
+    """The canonical arrays as float32 tensors on the inference device."""
 
     def __init__(self, canonical: dict, device, with_muscles: bool):
         def tensor(x, dtype=torch.float32):
@@ -73,13 +137,14 @@ class _Template:
 
 def predict_batches(model, features, transforms, canonical: dict, *, batch_size: int = PREDICTION_BATCH,
                     device="cpu", muscles: bool | None = None) -> Iterator[tuple[slice, dict]]:
-    """Yield (frame slice, outputs) per batch of frames; outputs are float32 numpy arrays d_musc, d_res,
-    skin, muscle, bone (t, N, 3), and muscles (t, Nm, 3) when `muscles` (default: when the template has
-    individual muscles).
+    """Yield (frame slice, outputs) per batch of frames; outputs are float32 C-contiguous numpy arrays d_musc,
+    d_res, skin, muscle, bone (t, N, 3), and muscles (t, Nm, 3) when `muscles` (default: when the template has
+    individual muscles). Every batch has arrays of its own (a consumer may keep them).
 
     features: (T, P) pose features; transforms: (T, J, 4, 4) joint transforms relative to the bind pose
     (metres); canonical: canonical-store arrays (skin, muscle, bone, faces, skin_weights, and the
-    muscle_* binding arrays for individual muscles).
+    muscle_* binding arrays for individual muscles). Runs under torch.inference_mode with the caller's
+    torch thread count.
     """
     features = np.asarray(features)
     transforms = np.asarray(transforms)
@@ -100,14 +165,12 @@ def predict_batches(model, features, transforms, canonical: dict, *, batch_size:
             r = torch.as_tensor(features[frames], dtype=torch.float32, device=device)
             pose = torch.as_tensor(transforms[frames], dtype=torch.float32, device=device)
             d_musc, d_res = model(r)
-            skin = template.skin + skin_displacement(d_musc, d_res)
-            out = {"d_musc": d_musc, "d_res": d_res,
-                   "skin": linear_blend_skinning(skin, template.weights, pose),
-                   "muscle": linear_blend_skinning(template.muscle + d_musc, template.weights, pose),
-                   "bone": linear_blend_skinning(template.bone, template.weights, pose)}
+            skin, muscle, bone = posed_layers(pose, template.weights, [
+                (template.skin, skin_displacement(d_musc, d_res)), (template.muscle, d_musc), (template.bone, None)])
+            out = {"d_musc": d_musc, "d_res": d_res, "skin": skin, "muscle": muscle, "bone": bone}
             if with_muscles:
                 carried = (d_musc[:, template.muscle_corners] * template.muscle_bary[None, :, :, None]).sum(2)
-                out["muscles"] = linear_blend_skinning(template.muscle_rest + carried, template.muscle_weights, pose)
+                out["muscles"], = posed_layers(pose, template.muscle_weights, [(template.muscle_rest, carried)])
             yield frames, {k: np.ascontiguousarray(v.cpu().numpy()) for k, v in out.items()}
 
 

@@ -24,10 +24,13 @@ Output layer (all architectures):
   posed result is exactly LBS of the bind layers, the paper's kinematic baseline, and the priors start at
   their rest value. Gradients still reach every layer after the first step, because the output layer's
   own gradient (features x loss gradient) is non-zero.
-- It predicts millimetres, scaled to metres on the way out (OUTPUT_UNIT_M). Adam moves every weight by
+- It predicts centimetres, scaled to metres on the way out (OUTPUT_UNIT_M). Adam moves every weight by
   about the learning rate per step whatever the gradient's size, so the output unit sets the size of the
   steps in displacement space: with lr 1e-4 and 512 features a step moves an output by at most ~0.05
-  units, i.e. 0.05 mm here, where metres would make it 5 cm and training would jitter.
+  units. Measured on the demo subject (324 training frames, so the paper's 20 epochs of 128 are 60 steps):
+  millimetres let the 60 steps reach ~3 mm of displacement and the fit stalled at 10-20% below LBS on
+  the training shots; centimetres (at most ~0.5 mm per step) fit the training shots to 30-50% below LBS in
+  the same 60 steps; metres would make a single step move an output by up to 5 cm.
 - In training mode it computes W h^T (3N, B) rather than h W^T (B, 3N): the result is stored
   vertex-major, so the energies' sparse operators see (N, 3B) matrices without a copy (see
   losses.vertex_major); the returned (B, N, 3) tensors are views of that storage. In eval mode (inference)
@@ -42,7 +45,7 @@ from torch import nn
 ARCHITECTURES = ("linear", "mlp", "unet")
 HIDDEN_WIDTHS = (512, 1024, 1024)  # encoder 512, 1024; bottleneck 1024 (the decoder mirrors the encoder)
 DROPOUT = 0.1
-OUTPUT_UNIT_M = 1e-3  # the output layer predicts millimetres
+OUTPUT_UNIT_M = 1e-2  # the output layer predicts centimetres
 
 
 def hidden_block(n_in: int, n_out: int, dropout: float = DROPOUT) -> nn.Sequential:

@@ -1324,8 +1324,8 @@ def _scaled(vectors, rms):
 
 
 def mocap_pose_error(local_rotations, root_translation, *, seed: int, fps: float = FPS,
-                     noise_deg: float = 0.6, noise_band_hz: float = 3.0, bias_deg: float = 0.6,
-                     bias_period_s: float = 20.0, translation_noise_m: float = 0.003):
+                     noise_deg: float = 0.25, noise_band_hz: float = 3.0, bias_deg: float = 0.25,
+                     bias_period_s: float = 20.0, translation_noise_m: float = 0.0015):
     """The true motion as a markerless mocap would report it: (local rotations (T, J, 3, 3), root
     translation (T, 3) metres) -> the same, corrupted.
 
@@ -1340,12 +1340,13 @@ def mocap_pose_error(local_rotations, root_translation, *, seed: int, fps: float
        long one a slow drift.
     3. R'_j = R_j exp([b_j + n_j]x): the error acts in the joint's own frame (the root's included).
     4. Root translation: t' = t + m(t), m built like the noise (same band), RMS |m| = translation_noise_m.
-    Defaults (0.6 deg noise, 0.6 deg bias, 3 mm root) were chosen from the position error they cause
-    (errors compound along the 31-joint chains): a mean joint position error of 9-10.5 mm over the ten
-    exercises (the test prints it), and 8.8 mm mean skin error on the LBS-skinned synth.body mesh
-    (3,000 vertices); adding the synthetic truth's soft-tissue motion puts LBS-vs-truth near the paper's
-    LBS MPME of 13.1 mm. The 1.5 deg + 1.5 deg first tried gives 21 mm of skin error from the pose alone,
-    above the paper's total. The same seed gives the same error."""
+    Defaults (0.25 deg noise, 0.25 deg bias, 1.5 mm root): errors compound along the 31-joint chains;
+    0.6 + 0.6 deg gave 8.8 mm mean skin error from the pose alone on the LBS-skinned body, which drowned the
+    soft-tissue signal the model is meant to learn (the paper's LBS P90 is dominated by soft tissue), and
+    a model trained on a few hundred frames memorised the pose noise of its training shots instead of the
+    flesh. At 0.25 deg the residuals of the demo subject's tracked markers are ~3 mm without the soft
+    tissue (the error of a good optical mocap solve) against 3-5 mm mean / 11-15 mm P90 of soft tissue.
+    The same seed gives the same error."""
     rotations = np.asarray(local_rotations, dtype=np.float64)
     translation = np.asarray(root_translation, dtype=np.float64)
     n, j = rotations.shape[:2]

@@ -36,6 +36,15 @@ How an image is made:
    occlusion edges and UV seams (`_remap_guarded`).
 3. The atlas is sampled with trilinear mip-mapping (level from the screen-space derivatives of the UV
    buffer): a camera pixel covers several atlas texels, and point sampling would alias the markers.
+
+Where the time goes (a demo frame, 1280x720, 12k faces, one core: ~24 ms, was ~50 ms before the points
+below; measured with benchmarks/synth_render_speed.py): all per-pixel work is confined to the mesh. `_view`
+finds the window of the canvas that the mesh's projected box covers and that image pixels read (per-camera
+16x16-block extents of the remap tables), and the image box that reads it; only that window is rasterised,
+textured and remapped (a body covers ~20% of a frame). Faces outside the window are not handed to the
+rasteriser, and with `cull_back_faces` (right for a closed surface seen from outside) neither are back
+faces: OpenCV's cost is per vertex and face as much as per pixel. Texturing reads all mip levels from one
+packed image (`_packed_pyramid`), two `cv2.remap`s per frame instead of one gather per level.
 Near-plane clipping does not exist in the rasteriser: faces with a vertex closer than `MIN_DEPTH_M` to the
 camera plane (or behind it) are dropped; nothing of a studio subject is that close.
 
@@ -47,7 +56,9 @@ from __future__ import annotations
 
 import functools
 import math
+import weakref
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -127,15 +138,18 @@ def project_points(points: np.ndarray, camera) -> tuple[np.ndarray, np.ndarray]:
 
 
 _MAP_GRID_STEP = 8  # undistortion is solved on this pixel grid and spline-interpolated (error < 1e-3 px)
+_MAP_BLOCK = 16  # the remap tables' extent is summarised per block of this many pixels a side (`_view`)
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=16)
 def _distortion_canvas(K_bytes: bytes, dist_bytes: bytes, width: int, height: int):
     """Canvas pinhole camera and remap tables for a distorted camera (cached per camera, read-only arrays).
 
-    -> (K_canvas (3,3), canvas width, canvas height, map_x (H,W) float32, map_y (H,W) float32): image pixel
-    (row, col) reads the ideal-pinhole canvas at (map_y, map_x). The canvas keeps fx, fy and skew and shifts
-    the principal point so that it holds the undistorted position of every image pixel (2 px margin).
+    -> (K_canvas (3,3), canvas width, canvas height, map_x (H,W) float32, map_y (H,W) float32, block_extent):
+    image pixel (row, col) reads the ideal-pinhole canvas at (map_y, map_x); block_extent (4, H/16, W/16)
+    holds min map_x, max map_x, min map_y, max map_y per 16x16 block of image pixels (`_view`).
+    The canvas keeps fx, fy and skew and shifts the principal point so that it holds the undistorted position
+    of every image pixel (2 px margin).
     The undistorted positions come from `camera_model.undistort_points` (Newton, to 1e-10 px) on a grid of
     every 8th pixel, interpolated by a bicubic spline: the map is a smooth polynomial's inverse, so the
     interpolation adds < 1e-3 px for lenses in the studio's range at a tenth of the cost.
@@ -168,59 +182,176 @@ def _distortion_canvas(K_bytes: bytes, dist_bytes: bytes, width: int, height: in
     K_canvas[1, 2] -= y0
     map_x = (ideal_x - x0).astype(np.float32)
     map_y = (ideal_y - y0).astype(np.float32)
-    for array in (K_canvas, map_x, map_y):
+    block_extent = np.stack([_block_reduce(map_x, np.min), _block_reduce(map_x, np.max),
+                             _block_reduce(map_y, np.min), _block_reduce(map_y, np.max)])
+    for array in (K_canvas, map_x, map_y, block_extent):
         array.setflags(write=False)
-    return K_canvas, canvas_width, canvas_height, map_x, map_y
+    return K_canvas, canvas_width, canvas_height, map_x, map_y, block_extent
+
+
+def _block_reduce(values: np.ndarray, reduce) -> np.ndarray:
+    """reduce (np.min or np.max) over blocks of `_MAP_BLOCK` x `_MAP_BLOCK` pixels: (H,W) -> (ceil(H/b), ceil(W/b));
+    the last blocks of a row or column are the partial ones (edge-padded)."""
+    b = _MAP_BLOCK
+    height, width = values.shape
+    padded = np.pad(values, ((0, -height % b), (0, -width % b)), mode="edge")
+    return reduce(padded.reshape(padded.shape[0] // b, b, padded.shape[1] // b, b), axis=(1, 3))
 
 
 def _canvas(K: np.ndarray, dist: np.ndarray, width: int, height: int):
-    """(K_canvas, canvas width, canvas height, map_x | None, map_y | None); no maps when dist is all zero."""
+    """(K_canvas, canvas width, canvas height, map_x | None, map_y | None, block extent | None); no maps when
+    dist is all zero (the canvas is then the image)."""
     if not np.any(dist):
-        return K, width, height, None, None
+        return K, width, height, None, None, None
     return _distortion_canvas(np.ascontiguousarray(K).tobytes(), np.ascontiguousarray(dist).tobytes(), width, height)
 
 
 # ----------------------------------------------------------------------------------------------- raster
 
 
-def _rasterize(
-    points_world: np.ndarray,
-    triangles: np.ndarray,
-    attributes: np.ndarray,
-    K: np.ndarray,
-    R: np.ndarray,
-    t: np.ndarray,
-    width: int,
-    height: int,
-    cull_back_faces: bool,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Ideal-pinhole raster of a triangle list.
+_WINDOW_MARGIN = 3
+"""Canvas pixels kept around what is drawn and what the image reads: derivative-based steps (`_level_of_detail`,
+`_one_sided_step`) look one pixel to each side and bilinear reads one pixel on, so their values inside the
+window are those of the whole canvas."""
 
-    points_world (V,3), triangles (F,3) int, attributes (V,3) (values in [0, 1] keep OpenCV's contract) ->
-    (attributes (H,W,3) float32, NaN where empty; inverse depth 1/z (H,W) float32, NaN where empty).
-    Inverse depth is returned because it is affine in screen space, so resampling interpolates it exactly on
-    planes.
+
+@dataclass(frozen=True)
+class _View:
+    """Where a mesh lands in one camera: the part of the pinhole canvas to rasterise and the image pixels
+    that read it. Everything outside them is empty canvas and background image, so no work is spent there.
+
+    faces: indices (F',) of the faces worth drawing (in front of the camera, their bounding box reaching the
+    window, and with cull_back_faces not clearly turned away). K, R, t: the window's pinhole camera (the
+    canvas camera with its principal point moved by the window's corner); width, height: the window's size;
+    depth_range: (zNear, zFar) for the rasteriser, around every face in front of the camera (so neither the
+    window nor culling changes the depth quantisation); box: (row slice, column slice) of the image pixels
+    that can see the mesh; maps: (map_x, map_y) (box shape) window positions those pixels read, None without
+    lens distortion (the window then is the box).
+    """
+
+    faces: np.ndarray
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    width: int
+    height: int
+    depth_range: tuple[float, float]
+    cull_back_faces: bool
+    box: tuple
+    maps: tuple | None
+
+
+def _view(vertices: np.ndarray, faces: np.ndarray, camera, cull_back_faces: bool = False) -> _View | None:
+    """The `_View` of a triangle mesh (vertices (N,3) world, faces (F,3) int) in a camera; None when no face
+    can reach an image pixel.
+
+    1. Faces with a vertex nearer than MIN_DEPTH_M are dropped; the others' vertices go through the canvas
+       pinhole camera. 2. The window starts as their pixel bounding box (+ margin). 3. Through a lens, the
+       image pixels that can read it are the 16x16 blocks whose remap extent (cached per camera) meets it;
+       the window is then cut to what those blocks read (+ margin). 4. Faces whose pixel bounding box misses
+       the window cannot cover one of its pixel centres and are dropped. 5. With cull_back_faces, faces
+       clearly turned away are dropped too: the rasteriser would cull them, but only after transforming and
+       setting up each one (its cost is per vertex and face, so this halves it). In front of a pinhole the
+       sign of a face's projected area is that of n . (camera - v0); a counter-clockwise face seen from
+       outside projects with negative area in the y-down image, so faces with a doubled area above
+       0.05 px^2 are back faces; slivers around 0 are left to the rasteriser's own test.
+    """
+    K, dist, R, t, width, height = camera_arrays(camera)
+    K_canvas, canvas_width, canvas_height, map_x, map_y, block_extent = _canvas(K, dist, width, height)
+    vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    faces = np.asarray(faces).reshape(-1, 3)
+    if len(faces) == 0:
+        return None
+    camera_points = vertices @ R.T + t
+    depth = camera_points[:, 2]
+    near = ~(depth >= MIN_DEPTH_M)  # NaN vertices too
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = (K_canvas[0, 0] * camera_points[:, 0] + K_canvas[0, 1] * camera_points[:, 1]) / depth + K_canvas[0, 2]
+        y = K_canvas[1, 1] * camera_points[:, 1] / depth + K_canvas[1, 2]
+    if near.any():
+        drawn = np.flatnonzero(~near[faces].any(axis=1))
+        if len(drawn) == 0:
+            return None
+        used = np.zeros(len(vertices), dtype=bool)
+        used[faces[drawn]] = True
+        x_used, y_used, depth_used = x[used], y[used], depth[used]
+    else:  # the common case: every face is in front; the box of all vertices is that of the faces (or holds it)
+        drawn = None
+        x_used, y_used, depth_used = x, y, depth
+    m = _WINDOW_MARGIN
+    mesh_window = (
+        max(math.floor(float(x_used.min())) - m, 0),
+        min(math.ceil(float(x_used.max())) + m + 1, canvas_width),  # exclusive
+        max(math.floor(float(y_used.min())) - m, 0),
+        min(math.ceil(float(y_used.max())) + m + 1, canvas_height),
+    )
+    left, right, top, bottom = mesh_window
+    if left >= right or top >= bottom:
+        return None
+    if map_x is None:
+        box = np.s_[top:bottom, left:right]
+    else:
+        min_x, max_x, min_y, max_y = block_extent
+        reads = (max_x >= left - 1) & (min_x <= right) & (max_y >= top - 1) & (min_y <= bottom)
+        block_rows, block_columns = np.flatnonzero(reads.any(axis=1)), np.flatnonzero(reads.any(axis=0))
+        if len(block_rows) == 0:
+            return None
+        b = _MAP_BLOCK
+        blocks = np.s_[block_rows[0] : block_rows[-1] + 1, block_columns[0] : block_columns[-1] + 1]
+        box = np.s_[block_rows[0] * b : min((block_rows[-1] + 1) * b, height),
+                    block_columns[0] * b : min((block_columns[-1] + 1) * b, width)]
+        left = max(left, math.floor(float(min_x[blocks].min())) - m)
+        right = min(right, math.ceil(float(max_x[blocks].max())) + m + 1)
+        top = max(top, math.floor(float(min_y[blocks].min())) - m)
+        bottom = min(bottom, math.ceil(float(max_y[blocks].max())) + m + 1)
+        if left >= right or top >= bottom:
+            return None
+    if drawn is None:
+        drawn = np.arange(len(faces))
+    if (left, right, top, bottom) != mesh_window:
+        # a pixel centre (column c, row r) sits at canvas position (c, r): keep faces whose box can hold one
+        face_x, face_y = x[faces[drawn]], y[faces[drawn]]
+        drawn = drawn[(face_x.max(axis=1) >= left - 1) & (face_x.min(axis=1) <= right)
+                      & (face_y.max(axis=1) >= top - 1) & (face_y.min(axis=1) <= bottom)]
+        if len(drawn) == 0:
+            return None
+    # depth is stored through a [zNear, zFar] normalisation in float32: a tight range keeps it exact to ~1e-6
+    depth_range = (0.99 * float(depth_used.min()), 1.01 * float(depth_used.max()) + 1e-3)
+    if cull_back_faces:
+        corners = faces[drawn]
+        x0, x1, x2 = x[corners[:, 0]], x[corners[:, 1]], x[corners[:, 2]]
+        y0, y1, y2 = y[corners[:, 0]], y[corners[:, 1]], y[corners[:, 2]]
+        drawn = drawn[(x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0) <= 0.05]
+    K_window = K_canvas.copy()
+    K_window[0, 2] -= left
+    K_window[1, 2] -= top
+    maps = None
+    if map_x is not None:
+        maps = (map_x[box] - np.float32(left), map_y[box] - np.float32(top))
+    return _View(drawn, K_window, R, t, right - left, bottom - top, depth_range, cull_back_faces, box, maps)
+
+
+def _view_raster(view: _View, points_world: np.ndarray, triangles: np.ndarray, attributes: np.ndarray):
+    """Pinhole raster of a triangle list on the view's window.
+
+    points_world (V,3), triangles (F,3) int (in front of the camera: the view's faces), attributes (V,3)
+    (values in [0, 1] keep OpenCV's contract) -> (attributes (h,w,3) float32, NaN where empty; inverse depth
+    1/z (h,w) float32, NaN where empty). Inverse depth is returned because it is affine in screen space, so
+    resampling interpolates it exactly on planes.
     """
     import cv2
 
-    points_world = np.asarray(points_world, dtype=np.float64)
-    triangles = np.asarray(triangles).reshape(-1, 3)
-    attribute_image = np.full((height, width, 3), np.nan, dtype=np.float32)
-    inverse_depth = np.full((height, width), np.nan, dtype=np.float32)
-    depth = points_world @ R[2] + t[2]
-    triangles = triangles[(depth[triangles] >= MIN_DEPTH_M).all(axis=1)]
+    attribute_image = np.full((view.height, view.width, 3), np.nan, dtype=np.float32)
+    inverse_depth = np.full((view.height, view.width), np.nan, dtype=np.float32)
     if len(triangles) == 0:
         return attribute_image, inverse_depth
-    used = depth[triangles]
-    # depth is stored through a [zNear, zFar] normalisation in float32: a tight range keeps it exact to ~1e-6
-    z_near = 0.99 * float(used.min())
-    z_far = 1.01 * float(used.max()) + 1e-3
-    depth_image = np.full((height, width), z_far, dtype=np.float32)
-    world2cam, fov_y = world2cam_matrix(K, R, t, width, height)
+    z_near, z_far = view.depth_range
+    depth_image = np.full((view.height, view.width), z_far, dtype=np.float32)
+    world2cam, fov_y = world2cam_matrix(view.K, view.R, view.t, view.width, view.height)
     settings = cv2.TriangleRasterizeSettings().setShadingType(cv2.RASTERIZE_SHADING_SHADED)
     # Measured: with this world2cam, RASTERIZE_CULLING_CW drops the faces whose counter-clockwise normal
     # points away from the camera (back faces of an outward-oriented mesh) and keeps the others.
-    settings = settings.setCullingMode(cv2.RASTERIZE_CULLING_CW if cull_back_faces else cv2.RASTERIZE_CULLING_NONE)
+    settings = settings.setCullingMode(cv2.RASTERIZE_CULLING_CW if view.cull_back_faces else cv2.RASTERIZE_CULLING_NONE)
     attribute_image, depth_image = cv2.triangleRasterize(
         np.ascontiguousarray(points_world, dtype=np.float32),
         np.ascontiguousarray(triangles, dtype=np.int32),
@@ -236,18 +367,6 @@ def _rasterize(
     covered = np.isfinite(attribute_image[..., 0])  # the depth buffer is rewritten everywhere: use the colours
     inverse_depth[covered] = 1.0 / depth_image[covered]
     return attribute_image, inverse_depth
-
-
-def _canvas_raster(points_world, triangles, attributes, camera, cull_back_faces):
-    """Raster on the camera's ideal-pinhole canvas: -> (attributes (Hc,Wc,3), inverse depth (Hc,Wc), both NaN
-    where empty; maps (map_x, map_y) from image to canvas or None when the lens has no distortion; (W, H))."""
-    K, dist, R, t, width, height = camera_arrays(camera)
-    K_canvas, canvas_width, canvas_height, map_x, map_y = _canvas(K, dist, width, height)
-    attribute_image, inverse_depth = _rasterize(
-        points_world, triangles, attributes, K_canvas, R, t, canvas_width, canvas_height, cull_back_faces
-    )
-    maps = None if map_x is None else (map_x, map_y)
-    return attribute_image, inverse_depth, maps, (width, height)
 
 
 def _remap(canvas: np.ndarray, maps, interpolation: int, border=0.0) -> np.ndarray:
@@ -300,27 +419,25 @@ def _remap_guarded(canvas: np.ndarray, maps) -> np.ndarray:
     return linear
 
 
-def _composite(colour_canvas: np.ndarray, covered: np.ndarray, maps, background, size) -> np.ndarray:
-    """Image (H,W,C) uint8 from a canvas colour image (Hc,Wc,C) float32 0-255 (0 where empty) and its
-    coverage (Hc,Wc) bool.
+def _composite(colour_window, covered, view: _View | None, background, channels: int, size) -> np.ndarray:
+    """Image (H,W,C) uint8, size (W, H), from the view's window colours (h,w,C) float32 0-255 (0 where empty)
+    and coverage (h,w) bool; view None: the background alone.
 
     Through a lens, colour and coverage are resampled bilinearly (premultiplied), so a silhouette pixel
     blends surface and background by how much of it the surface covers in the canvas."""
     import cv2
 
     width, height = size
-    channels = colour_canvas.shape[2]
     image = _background_image(background, height, width, channels)
-    if maps is None:
-        image[covered] = np.clip(np.rint(colour_canvas[covered]), 0, 255)
+    if view is None:
         return image
-    alpha = _remap(covered.astype(np.float32), maps, cv2.INTER_LINEAR)
-    box = _bounding_box(alpha > 0)
-    if box is None:
+    target = image[view.box]
+    if view.maps is None:
+        target[covered] = np.clip(np.rint(colour_window[covered]), 0, 255)
         return image
-    colour = _remap(colour_canvas, maps, cv2.INTER_LINEAR).reshape(height, width, channels)[box]
-    blended = colour + (1.0 - alpha[box])[..., None] * image[box]
-    image[box] = np.clip(np.rint(blended), 0, 255)
+    alpha = _remap(covered.astype(np.float32), view.maps, cv2.INTER_LINEAR)
+    colour = _remap(colour_window, view.maps, cv2.INTER_LINEAR).reshape(alpha.shape + (channels,))
+    target[...] = np.clip(np.rint(colour + (1.0 - alpha)[..., None] * target), 0, 255)
     return image
 
 
@@ -359,18 +476,19 @@ def lambert_shading(vertices, normals, camera, light_dir=None, ambient: float = 
 # ----------------------------------------------------------------------------------------------- texturing
 
 
-def _seam_split_raster(vertices, faces, corner_uv, shading, camera, cull_back_faces):
-    """Canvas raster of (u, v, shading) with every face owning its three corners, so that UV seams separate
-    cleanly: -> as `_canvas_raster`, attributes channels (u, v, shading) with u, v normalised."""
+def _seam_split_raster(vertices, faces, corner_uv, shading, view: _View):
+    """Window raster of (u, v, shading) of the view's faces, every face owning its three corners, so that UV
+    seams separate cleanly: -> as `_view_raster`, attribute channels (u, v, shading) with u, v normalised."""
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    corner_uv = np.asarray(corner_uv, dtype=np.float64).reshape(len(faces), 3, 2)
+    corner_uv = np.asarray(corner_uv).reshape(len(faces), 3, 2)[view.faces]
+    faces = faces[view.faces]
     split_points = vertices[faces].reshape(-1, 3)
     attributes = np.empty((len(split_points), 3), dtype=np.float32)
     attributes[:, :2] = corner_uv.reshape(-1, 2)
-    attributes[:, 2] = 1.0 if shading is None else np.asarray(shading, dtype=np.float64)[faces].reshape(-1)
+    attributes[:, 2] = 1.0 if shading is None else np.asarray(shading)[faces].reshape(-1)
     triangles = np.arange(len(split_points), dtype=np.int32).reshape(-1, 3)
-    return _canvas_raster(split_points, triangles, attributes, camera, cull_back_faces)
+    return _view_raster(view, split_points, triangles, attributes)
 
 
 def _atlas_pixels(uv01: np.ndarray, atlas_width: int, atlas_height: int) -> np.ndarray:
@@ -386,15 +504,20 @@ def _axis_footprint_sq(u: np.ndarray, v: np.ndarray, axis: int) -> np.ndarray:
 
     Of the forward and backward differences the shorter one counts, so a jump across an atlas seam or a
     silhouette is not taken for texture minification; NaN where neither exists."""
+    result = np.full(u.shape, np.nan, dtype=np.float32)
+    if u.shape[axis] < 2:
+        return result
     du = np.diff(u, axis=axis)
     dv = np.diff(v, axis=axis)
-    step_sq = du * du + dv * dv
-    pad = [(0, 0), (0, 0)]
-    pad[axis] = (0, 1)
-    forward = np.pad(step_sq, pad, constant_values=np.nan)
-    pad[axis] = (1, 0)
-    backward = np.pad(step_sq, pad, constant_values=np.nan)
-    return np.fmin(forward, backward)
+    step_sq = du * du + dv * dv  # step k is between pixels k and k + 1 along the axis
+    first, last, middle, before, after = (
+        (np.s_[:1], np.s_[-1:], np.s_[1:-1], np.s_[:-1], np.s_[1:]) if axis == 0
+        else (np.s_[:, :1], np.s_[:, -1:], np.s_[:, 1:-1], np.s_[:, :-1], np.s_[:, 1:])
+    )
+    result[first] = step_sq[first]
+    result[last] = step_sq[last]
+    np.fmin(step_sq[before], step_sq[after], out=result[middle])  # fmin: a NaN side does not count
+    return result
 
 
 def _bounding_box(mask: np.ndarray):
@@ -406,13 +529,13 @@ def _bounding_box(mask: np.ndarray):
     return np.s_[max(rows[0] - 1, 0) : rows[-1] + 2, max(columns[0] - 1, 0) : columns[-1] + 2]
 
 
-def _footprint(uv_px: np.ndarray) -> np.ndarray:
-    """Atlas pixels per image pixel, the longer of the two screen-axis derivative vectors: (H,W,2) -> (H,W)
-    float32, at least 1 (also where a pixel has no surface neighbour)."""
+def _level_of_detail(uv_px: np.ndarray) -> np.ndarray:
+    """Mip level log2(atlas pixels per image pixel), with the footprint the longer of the two screen-axis
+    derivative vectors: (H,W,2) -> (H,W) float32, >= 0 (0 also where a pixel has no surface neighbour)."""
     u = np.ascontiguousarray(uv_px[..., 0], dtype=np.float32)
     v = np.ascontiguousarray(uv_px[..., 1], dtype=np.float32)
     footprint_sq = np.fmax(_axis_footprint_sq(u, v, 1), _axis_footprint_sq(u, v, 0))
-    return np.sqrt(np.where(footprint_sq > 1.0, footprint_sq, 1.0))
+    return np.float32(0.5) * np.log2(np.fmax(footprint_sq, np.float32(1.0)))  # fmax: NaN (no neighbour) -> 1
 
 
 def render_uv_buffer(
@@ -433,16 +556,27 @@ def render_uv_buffer(
     canvas is resampled bilinearly, except across silhouettes, occlusion edges and UV seams, where the
     nearest canvas pixel is used (`_remap_guarded`).
     """
-    attribute_image, inverse_depth, maps, _ = _seam_split_raster(vertices, faces, corner_uv, None, camera, cull_back_faces)
+    camera = camera_arrays(camera)
+    width, height = camera[4], camera[5]
+    uv_image = np.full((height, width, 2), np.nan, dtype=np.float32)
+    depth_image = np.full((height, width), np.inf, dtype=np.float32)
+    mask_image = np.zeros((height, width), dtype=bool)
+    view = _view(vertices, faces, camera, cull_back_faces)
+    if view is None:
+        return uv_image, depth_image, mask_image
+    attribute_image, inverse_depth = _seam_split_raster(vertices, faces, corner_uv, None, view)
     uv_px = _atlas_pixels(attribute_image[..., :2], int(atlas_size[0]), int(atlas_size[1]))
-    if maps is not None:
-        uv_px = _remap_guarded(uv_px, maps)
-        inverse_depth = _remap_guarded(inverse_depth, maps)
+    if view.maps is not None:
+        uv_px = _remap_guarded(uv_px, view.maps)
+        inverse_depth = _remap_guarded(inverse_depth, view.maps)
     mask = np.isfinite(inverse_depth)
     with np.errstate(divide="ignore"):
         depth = np.where(mask, 1.0 / inverse_depth, np.float32(np.inf)).astype(np.float32)
     uv_px[~mask] = np.nan
-    return uv_px, depth, mask
+    uv_image[view.box] = uv_px
+    depth_image[view.box] = depth
+    mask_image[view.box] = mask
+    return uv_image, depth_image, mask_image
 
 
 def atlas_pyramid(atlas_image: np.ndarray, min_size: int = 8) -> tuple[np.ndarray, ...]:
@@ -498,6 +632,80 @@ def sample_atlas(pyramid: Sequence[np.ndarray], uv_px: np.ndarray, level: np.nda
     return colours
 
 
+_PACKED_MARGIN = 2  # replicated texels around each level in the packed pyramid: BORDER_REPLICATE within it
+_packed_pyramids: dict = {}  # id(level 0) -> (weak references to the levels, packed image, offsets): `_packed_pyramid`
+
+
+def _packed_pyramid(pyramid: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """All mip levels in one image, so one `cv2.remap` can read each pixel at its own level: -> (packed
+    (Hp,Wp[,C]), offsets (L,2) float32 packed (column, row) of each level's texel (0, 0)).
+
+    Level 0 sits on the left, the smaller levels stacked to its right, each inside a `_PACKED_MARGIN`-texel
+    replicated border, so a bilinear read up to that far outside a level sees what BORDER_REPLICATE would
+    (atlas positions never leave [-0.5, size - 0.5] by more than rounding). Kept per pyramid (the same level
+    arrays; dropped with its level 0): a worker renders every frame with one pyramid.
+    """
+    import cv2
+
+    key = id(pyramid[0])
+    cached = _packed_pyramids.get(key)
+    if cached is not None and len(cached[0]) == len(pyramid) and all(r() is a for r, a in zip(cached[0], pyramid)):
+        return cached[1], cached[2]
+    m = _PACKED_MARGIN
+    height, width = pyramid[0].shape[:2]
+    offsets = [(m, m)]
+    column, row = width + 3 * m, m
+    for level in pyramid[1:]:
+        offsets.append((column, row))
+        row += level.shape[0] + 2 * m
+    packed_width = max(width + 2 * m, column + (pyramid[1].shape[1] + m if len(pyramid) > 1 else 0))
+    packed = np.zeros((max(height + 2 * m, row - m), packed_width) + pyramid[0].shape[2:], dtype=pyramid[0].dtype)
+    for level, (x, y) in zip(pyramid, offsets):
+        h, w = level.shape[:2]
+        bordered = cv2.copyMakeBorder(level, m, m, m, m, cv2.BORDER_REPLICATE)
+        packed[y - m : y + h + m, x - m : x + w + m] = bordered.reshape((h + 2 * m, w + 2 * m) + level.shape[2:])
+    offsets = np.asarray(offsets, dtype=np.float32)
+    if cached is None:
+        weakref.finalize(pyramid[0], _packed_pyramids.pop, key, None)
+    _packed_pyramids[key] = (tuple(weakref.ref(level) for level in pyramid), packed, offsets)
+    return packed, offsets
+
+
+def _sample_atlas_image(pyramid: Sequence[np.ndarray], uv_px: np.ndarray, level: np.ndarray) -> np.ndarray:
+    """`sample_atlas` on an image: uv_px (h,w,2) level-0 atlas pixels (NaN where no surface), level (h,w)
+    finite -> (h,w,C) float32 colours (finite everywhere; meaningless where uv_px is NaN).
+
+    The same trilinear lookup (bilinear in levels floor(level) and the next, blended by the fraction), read
+    from the `_packed_pyramid` by two `cv2.remap`s of the whole image, one per level of the pair: no per-level
+    gathering and scattering of pixel lists (~3x faster than `sample_atlas` when half the image is covered)."""
+    import cv2
+
+    packed, offsets = _packed_pyramid(pyramid)
+    top = len(pyramid) - 1
+    level = np.clip(level, np.float32(0.0), np.float32(top), dtype=np.float32)
+    finer = level.astype(np.uint8)  # floor: level >= 0
+    fraction = level - finer
+    coarser = np.minimum(finer + np.uint8(1), np.uint8(top))
+    # NaN (no surface) -> -1, a valid position; every atlas position is >= -0.5
+    columns = np.fmax(uv_px[..., 0], np.float32(-1.0))
+    rows = np.fmax(uv_px[..., 1], np.float32(-1.0))
+    scale_table = np.zeros(256, dtype=np.float32)
+    scale_table[: top + 1] = np.float32(0.5) ** np.arange(top + 1, dtype=np.float32)
+    column_table = np.zeros(256, dtype=np.float32)
+    column_table[: top + 1] = offsets[:, 0]
+    row_table = np.zeros(256, dtype=np.float32)
+    row_table[: top + 1] = offsets[:, 1]
+    samples = []
+    for k in (finer, coarser):
+        scale = cv2.LUT(k, scale_table)
+        map_x = columns * scale + cv2.LUT(k, column_table)
+        map_y = rows * scale + cv2.LUT(k, row_table)
+        sampled = cv2.remap(packed, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        samples.append(sampled.astype(np.float32))
+    fine, coarse = (sample.reshape(uv_px.shape[:2] + (-1,)) for sample in samples)
+    return fine + fraction[..., None] * (coarse - fine)
+
+
 def render_textured(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -525,20 +733,25 @@ def render_textured(
     pyramid = tuple(atlas) if isinstance(atlas, (tuple, list)) else atlas_pyramid(np.asarray(atlas))
     atlas_height, atlas_width = pyramid[0].shape[:2]
     channels = 1 if pyramid[0].ndim == 2 else pyramid[0].shape[2]
+    camera = camera_arrays(camera)
+    view = _view(vertices, faces, camera, cull_back_faces)
+    if view is None:
+        image = _composite(None, None, None, background, channels, (camera[4], camera[5]))
+        return image[..., 0] if pyramid[0].ndim == 2 else image
     if normals is None:
         normals = vertex_normals(vertices, faces)
-    shading = lambert_shading(vertices, normals, camera, light_dir, ambient)
-    attribute_image, _, maps, size = _seam_split_raster(vertices, faces, corner_uv, shading, camera, cull_back_faces)
+    shading = lambert_shading(vertices, normals, camera, light_dir, ambient).astype(np.float32)
+    attribute_image, _ = _seam_split_raster(vertices, faces, corner_uv, shading, view)
     covered = np.isfinite(attribute_image[..., 0])
-    colour_canvas = np.zeros(covered.shape + (channels,), dtype=np.float32)
+    colour_window = np.zeros(covered.shape + (channels,), dtype=np.float32)
     box = _bounding_box(covered)
     if box is not None:
-        uv_px = _atlas_pixels(attribute_image[box][..., :2], atlas_width, atlas_height)
-        level = np.log2(_footprint(uv_px))
-        inside = covered[box]
-        colours = sample_atlas(pyramid, uv_px[inside], level[inside])
-        colour_canvas[box][inside] = colours * attribute_image[box][..., 2][inside][:, None]
-    image = _composite(colour_canvas, covered, maps, background, size)
+        attributes = attribute_image[box]
+        uv_px = _atlas_pixels(attributes[..., :2], atlas_width, atlas_height)
+        colours = _sample_atlas_image(pyramid, uv_px, _level_of_detail(uv_px))
+        # shading is NaN where no surface (fmax -> 0), so those pixels stay 0
+        colour_window[box] = colours * np.fmax(attributes[..., 2], np.float32(0.0))[..., None]
+    image = _composite(colour_window, covered, view, background, channels, (camera[4], camera[5]))
     return image[..., 0] if pyramid[0].ndim == 2 else image
 
 
@@ -565,10 +778,16 @@ def render_vertex_colours(
         normals = vertex_normals(vertices, faces)
     shading = lambert_shading(vertices, normals, camera, light_dir, ambient)
     attributes = np.clip(colours01.reshape(-1, 3) * shading[:, None], 0.0, 1.0)
-    colour_canvas, _, maps, size = _canvas_raster(vertices, faces, attributes, camera, cull_back_faces)
-    covered = np.isfinite(colour_canvas[..., 0])
-    colour_canvas = np.where(covered[..., None], colour_canvas * np.float32(255.0), np.float32(0.0))
-    return _composite(colour_canvas, covered, maps, background, size)
+    camera = camera_arrays(camera)
+    size = (camera[4], camera[5])
+    view = _view(vertices, faces, camera, cull_back_faces)
+    if view is None:
+        return _composite(None, None, None, background, 3, size)
+    faces = np.asarray(faces).reshape(-1, 3)[view.faces]
+    colour_window, _ = _view_raster(view, vertices, faces, attributes)
+    covered = np.isfinite(colour_window[..., 0])
+    colour_window = np.where(covered[..., None], colour_window * np.float32(255.0), np.float32(0.0))
+    return _composite(colour_window, covered, view, background, 3, size)
 
 
 # ----------------------------------------------------------------------------------------------- after the lens
@@ -587,10 +806,15 @@ def degrade(
 
     In the order light meets them: motion blur (a line kernel `motion_blur_px` long at `motion_angle_deg`
     from the image x axis, 0 = none), optical blur (Gaussian, `blur_sigma_px`, 0 = none), sensor noise
-    (Gaussian, `noise_sigma` grey levels, independent per pixel and channel, drawn from `seed`).
+    (Gaussian, `noise_sigma` grey levels, independent per pixel and channel, drawn from `seed`), then
+    rounding to the nearest grey level, saturated to 0-255.
+    The noise comes from OpenCV's generator (`cv2.randn`, ~5x faster than numpy's for a video frame), seeded
+    with a 31-bit state derived from `seed` by numpy's SeedSequence (so neighbouring seeds, e.g. consecutive
+    frames, get unrelated streams) or drawn from `seed` when it is a Generator.
     """
     import cv2
 
+    image = np.asarray(image)
     result = image.astype(np.float32)
     if motion_blur_px > 1.0:
         size = int(math.ceil(motion_blur_px)) | 1
@@ -604,10 +828,19 @@ def degrade(
         result = cv2.filter2D(result, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REPLICATE)
     if blur_sigma_px > 0:
         result = cv2.GaussianBlur(result, (0, 0), blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
-    if noise_sigma > 0:
-        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-        result += rng.normal(0.0, noise_sigma, size=result.shape).astype(np.float32)
-    return np.clip(np.rint(result), 0, 255).astype(np.uint8)
+    if noise_sigma <= 0:
+        return np.clip(np.rint(result), 0, 255).astype(np.uint8)
+    if isinstance(seed, np.random.Generator):
+        state = int(seed.integers(1, 2**31))
+    else:  # cv2.setRNGSeed takes a positive C int
+        state = int(np.random.SeedSequence(int(seed)).generate_state(1)[0]) % (2**31 - 1) + 1
+    # one channel: cv2.randn's scalar mean and sigma would apply to a multi-channel array's first channel only
+    noise = np.empty((result.shape[0], result.size // result.shape[0]), dtype=np.float32)
+    cv2.setRNGSeed(state)
+    cv2.randn(noise, 0.0, float(noise_sigma))
+    # float -> uint8 in OpenCV rounds to nearest (half to even, as np.rint) and saturates
+    degraded = cv2.add(result.reshape(noise.shape), noise, dtype=cv2.CV_8U)
+    return degraded.reshape(image.shape)
 
 
 def visibility(points: np.ndarray, camera, depth_buffer: np.ndarray, tol: float = 0.01) -> np.ndarray:

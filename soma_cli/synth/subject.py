@@ -164,7 +164,8 @@ def _render_shot_camera(task) -> tuple[str, int]:
 
     def frames():
         for t in range(len(posed)):
-            image = render_textured(posed[t], faces, corner_uv, pyramid, camera)
+            # the skin is closed and every camera is outside it: back faces are never the nearest surface
+            image = render_textured(posed[t], faces, corner_uv, pyramid, camera, cull_back_faces=True)
             yield degrade(image, blur_sigma_px=blur, noise_sigma=noise, seed=seed + t)
 
     n = write_video(path, frames(), fps)
@@ -254,11 +255,11 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
         true = make_motion(shot.exercise, body, duration_s=preset.duration_s, fps=FPS, seed=seed * 1000 + k)
         seen_rot, seen_root = mocap_pose_error(true.local_rotations, true.root_translation, seed=seed * 1000 + k)
         load = loads[shot.load]
-        truth = tissue_model.true_displacements(tissue, true.local_rotations, load)
         local_t = np.broadcast_to(body.offsets, true.local_rotations.shape[:2] + (3,)).copy()
         local_t[:, 0] = true.root_translation
         world = forward_kinematics(body.parents, true.local_rotations, local_t)
         transforms = relative_transforms(world, body.bind_world)
+        truth = tissue_model.true_displacements(tissue, true.local_rotations, load, transforms)
         posed = linear_blend_skinning(body.vertices[None] + truth.d_skin, body.weights, transforms)
         landmarks = landmark_points(posed, faces, corner_face, corner_bary)          # (T, L, 3)
         canon = landmark_points(truth.d_skin, faces, corner_face, corner_bary)       # true canonical residuals
@@ -428,7 +429,7 @@ def write_contact_sheet(path: Path, body, faces, atlas, atlas_image, rig, arrays
     pyramid = atlas_pyramid(atlas_image)
     tiles = []
     for camera in rig:
-        image = render_textured(posed, faces, atlas.face_uv, pyramid, camera)
+        image = render_textured(posed, faces, atlas.face_uv, pyramid, camera, cull_back_faces=True)
         image = cv2.resize(image, (camera.width // 4, camera.height // 4), interpolation=cv2.INTER_AREA)
         cv2.putText(image, camera.name, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, 255, 1, cv2.LINE_AA)
         tiles.append(image)

@@ -31,15 +31,30 @@ Skin:
    joint with offset normal n moves inward along -n by
    FAT_COMPRESSION x fat x min(1, sum over joints of g(theta / full angle) exp(-(x / width)^2) max(0, n.c)^2),
    at most FAT_COMPRESSION of the fat: the skin never reaches the muscle layer.
+   The flesh pushed out of the crease piles up beside it (passive soft tissue: a function of pose only, not
+   of load): the same skin vertices move outward along +n by
+   FLESH_BULGE_MM[joint] x g(theta / full angle) exp(-((|x| - 1.5 width) / width)^2) max(0, n.c),
+   a ridge on both sides of the crease on the flexion side, what LBS (rigid skin around a hinge) misses
+   most; it only thickens the fat, so no prism inverts.
+Flesh that is not LBS:
+4. (with `transforms`) Real flesh neither shrinks around a bent or twisted joint as linear blend skinning
+   does (the candy wrapper) nor follows a joint only where a rigger's weights say: it responds over a
+   broader region. The true skin and muscle layers are posed by dual-quaternion skinning with flesh
+   weights w' = the skinning weights diffused over the mesh (`FLESH_WEIGHT_DIFFUSION` steps of
+   w <- (w + mean of the neighbours' w) / 2, rows renormalised); in canonical space that is the per-vertex
+   correction (sum_j w_j R_j)^-1 (DQS_w'(v) - LBS_w(v)) (body.lbs.inverse_residual), added to d_skin (skin
+   vertices) and d_musc (muscle-layer vertices), its length saturated at `FLESH_LIMIT_M`. It is a function
+   of pose only and spans every joint: the pose correctives that the template's LBS lacks.
 Individual muscles:
-4. Every muscle vertex is bound to its closest muscle-layer triangle (anatomy.binding.bind_muscle_vertices,
+5. Every muscle vertex is bound to its closest muscle-layer triangle (anatomy.binding.bind_muscle_vertices,
    as the paper's supplementary and the `bind` command do) and follows the layer's field there
    (transfer_muscle_displacement).
 
 Calibration (defaults): at full flexion and load 1 the biceps belly rises ~15 mm, the quadriceps ~15 mm,
-glutes, hamstrings and calves ~12 mm; the skin of the worst-affected regions moves 10-25 mm, so that LBS
-(which has none of it) is off by the paper's order of magnitude (LBS mean 13 mm, P90 26 mm, which also
-includes mocap pose error).
+glutes, hamstrings and calves ~12 mm; the flesh ridges beside the creases 12-20 mm; the diffused
+dual-quaternion flesh adds the broad pose correctives. On the demo subject LBS of the bind layers under the
+mocap BVH is then off by 7.2 mm on average and 17.2 mm at the 90th percentile (the paper's real captures:
+13.1 / 26.0 mm), three quarters of it soft tissue the model can learn, the rest mocap pose error.
 """
 
 from __future__ import annotations
@@ -71,6 +86,21 @@ CREASE_JOINTS: dict[str, tuple[str, float]] = {
 }
 """Joints whose crease squeezes the fat: joint -> (the joint at the end of its child bone, crease width (m))."""
 
+FLESH_BULGE_MM: dict[str, float] = {
+    "LeftForeArm": 18.0, "LeftLeg": 20.0, "LeftUpLeg": 20.0, "LeftArm": 16.0, "LeftFoot": 6.0,
+}
+"""Peak outward displacement (mm) of the flesh ridge beside each crease at full flexion (right: the mirror)."""
+
+FLESH_LIMIT_M = 0.04
+"""Step 4's correction saturates smoothly at this length (|c| -> L tanh(|c| / L)): where the diffused weights
+mix distant bones (fingers, a deep squat's knee) flesh still moves at most ~4 cm off the skinned skin."""
+
+FLESH_WEIGHT_DIFFUSION = 60
+"""Diffusion steps from the skinning weights to the true flesh weights (step 4). Measured at the tracked
+markers of the demo subject (6,000 vertices): the whole field moves them 2.8-5.2 mm on average and 11-15 mm
+at the 90th percentile in curls and squats; plain dual quaternions (0 steps) 1.3-2 / 5-7 mm; 30 steps
+3-4.5 / 12-14 mm from step 4 alone."""
+
 TANGENTIAL_RATIO = 0.4
 FAT_COMPRESSION = 0.4
 MAX_RING = 1.0
@@ -95,6 +125,7 @@ class TissueParameters:
     full_angle_deg: dict[str, float] = field(default_factory=lambda: dict(FULL_ANGLE_DEG))
     tangential_ratio: float = TANGENTIAL_RATIO
     fat_compression: float = FAT_COMPRESSION
+    flesh_bulge_mm: dict[str, float] = field(default_factory=lambda: dict(FLESH_BULGE_MM))
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,9 +134,11 @@ class Tissue:
     unit pattern (K, 3)); drivers: per muscle the joint indices whose angles add up to theta and the full
     angle (rad); bulge: (n_muscles,) peak amplitude (m); limits: (n_muscles,) the `safe_amplitude` of each
     pattern (m); creases: per crease joint (joint index, bone direction e (3,), full angle (rad), vertices
-    (C,), along-bone distance (C,), width (m), normals (C, 3)); fat, muscle_thickness, normals: (N,), (N,),
-    (N, 3) of the layers; binding: (face (Nm,), bary (Nm, 3)) of the muscle vertices on the muscle layer;
-    muscle_offsets: (n_muscles + 1,) row ranges of each muscle in the concatenated muscle vertices."""
+    (C,), along-bone distance (C,), width (m), normals (C, 3), flesh ridge amplitude (m)); fat,
+    muscle_thickness, normals: (N,), (N,), (N, 3) of the layers; binding: (face (Nm,), bary (Nm, 3)) of the
+    muscle vertices on the muscle layer; muscle_offsets: (n_muscles + 1,) row ranges of each muscle in the
+    concatenated muscle vertices; skin_rest, muscle_rest (N, 3), weights and flesh_weights (N, J): the bind
+    layers, their skinning weights and the diffused flesh weights of step 4."""
 
     n_vertices: int
     n_joints: int
@@ -122,6 +155,10 @@ class Tissue:
     normals: np.ndarray
     binding: tuple
     muscle_offsets: np.ndarray
+    skin_rest: np.ndarray | None = None
+    muscle_rest: np.ndarray | None = None
+    weights: np.ndarray | None = None
+    flesh_weights: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -197,7 +234,8 @@ def muscle_pattern(muscle, layers, quality: np.ndarray, tangential_ratio: float 
     fade = smoothstep(quality[region] / QUALITY_FADE)
     grow = volume_slope(fade[:, None] * (bump[:, None] * normals + shortening))
     sink = volume_slope((fade * ring)[:, None] * normals)
-    lam = float(np.clip(grow / sink, 0.0, MAX_RING))
+    # a patch whose ring changes no volume (fully faded out) gets no ring
+    lam = float(np.clip(grow / sink, 0.0, MAX_RING)) if sink > 0 else 0.0
     return fade[:, None] * ((bump - lam * ring)[:, None] * normals + shortening)
 
 
@@ -293,9 +331,9 @@ def build_tissue(body, layers, muscles, parameters: TissueParameters | None = No
             e /= np.linalg.norm(e)
             offset = layers.skin - positions[j]
             along = offset @ e
-            near = np.flatnonzero((np.abs(along) < 3.0 * width) & (np.linalg.norm(offset, axis=1) < 4.0 * width))
+            near = np.flatnonzero((np.abs(along) < 4.0 * width) & (np.linalg.norm(offset, axis=1) < 4.0 * width))
             creases.append((j, e, np.radians(parameters.full_angle_deg[left]), near, along[near], width,
-                            layers.normals[near]))
+                            layers.normals[near], 1e-3 * parameters.flesh_bulge_mm.get(left, 0.0)))
     all_vertices = np.concatenate([m.vertices for m in muscles]) if muscles else np.zeros((0, 3))
     face, bary, _ = bind_muscle_vertices(layers.muscle, layers.faces, all_vertices)
     offsets = np.concatenate([[0], np.cumsum([len(m.vertices) for m in muscles])]).astype(np.int64)
@@ -304,15 +342,38 @@ def build_tissue(body, layers, muscles, parameters: TissueParameters | None = No
                   limits=limits,
                   creases=tuple(creases), fat_compression=parameters.fat_compression, fat=layers.fat,
                   muscle_thickness=layers.muscle_thickness, normals=layers.normals, binding=(face, bary),
-                  muscle_offsets=offsets)
+                  muscle_offsets=offsets, skin_rest=np.asarray(layers.skin), muscle_rest=np.asarray(layers.muscle),
+                  weights=np.asarray(body.weights),
+                  flesh_weights=diffused_weights(body.weights, layers.faces, FLESH_WEIGHT_DIFFUSION))
 
 
-def true_displacements(tissue: Tissue, local_rotations, load=1.0) -> TissueTruth:
-    """The true canonical displacements for T frames (module docstring, steps 2-4).
+def diffused_weights(weights, faces, steps: int) -> np.ndarray:
+    """Skinning weights (N, J) spread over the mesh (faces (F, 3)): `steps` times w <- (w + A w / deg) / 2,
+    A the vertex adjacency; rows renormalised to sum 1 -> (N, J)."""
+    import scipy.sparse as sparse
+
+    weights = np.asarray(weights, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    n = weights.shape[0]
+    rows = np.concatenate([faces.ravel(), np.roll(faces, 1, axis=1).ravel()])
+    cols = np.concatenate([np.roll(faces, 1, axis=1).ravel(), faces.ravel()])
+    adjacency = sparse.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n)).tocsr()
+    adjacency.data[:] = 1.0  # an edge shared by two faces counts once
+    degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
+    walk = sparse.diags(1.0 / degree) @ adjacency
+    out = weights.copy()
+    for _ in range(steps):
+        out = 0.5 * out + 0.5 * (walk @ out)
+    return out / out.sum(axis=1, keepdims=True)
+
+
+def true_displacements(tissue: Tissue, local_rotations, load=1.0, transforms=None) -> TissueTruth:
+    """The true canonical displacements for T frames (module docstring, steps 2-5).
 
     local_rotations: (T, J, 3, 3) local joint rotations relative to the bind pose (identity = bind pose,
     e.g. from forward kinematics of a BVH whose rest is the body's bind pose); load: scalar or (T,) >= 0,
-    the shot's load factor (1 = the calibration). Returns TissueTruth. Memory is ~2 x T x N x 3 floats:
+    the shot's load factor (1 = the calibration); transforms: (T, J, 4, 4) joint transforms relative to the
+    bind pose (the same pose), which add step 4 (none: the flesh follows LBS exactly). Returns TissueTruth. Memory is ~2 x T x N x 3 floats:
     call it on time chunks for long shots."""
     from soma_cli.anatomy.binding import transfer_muscle_displacement
 
@@ -337,16 +398,34 @@ def true_displacements(tissue: Tissue, local_rotations, load=1.0) -> TissueTruth
     d_musc = saturate_inward(d_musc, tissue.normals, tissue.muscle_thickness)
 
     squeeze = np.zeros((n_frames, tissue.n_vertices))
-    for j, e, full, near, along, width, normals in tissue.creases:
+    ridge = np.zeros((n_frames, tissue.n_vertices))
+    for j, e, full, near, along, width, normals, flesh in tissue.creases:
         bend = rotations[:, j] @ e - e  # (T, 3)
         across = bend - (bend @ e)[:, None] * e
         length = np.linalg.norm(across, axis=1, keepdims=True)
         side = np.divide(across, length, out=np.zeros_like(across), where=length > 1e-9)
-        facing = np.clip(normals @ side.T, 0.0, None).T ** 2  # (T, C)
-        squeeze[:, near] += np.exp(-(along / width) ** 2)[None] * facing * smoothstep(angles[:, j] / full)[:, None]
+        facing = np.clip(normals @ side.T, 0.0, None).T  # (T, C)
+        flexion = smoothstep(angles[:, j] / full)[:, None]
+        squeeze[:, near] += np.exp(-(along / width) ** 2)[None] * facing ** 2 * flexion
+        beside = np.exp(-((np.abs(along) - 1.5 * width) / width) ** 2)
+        ridge[:, near] += flesh * beside[None] * facing * flexion
     # overlapping creases never squeeze more than FAT_COMPRESSION of the fat
     squeeze = np.minimum(squeeze, 1.0) * (tissue.fat_compression * tissue.fat)[None]
-    d_skin = d_musc - squeeze[..., None] * tissue.normals[None]
+    d_skin = d_musc + (ridge - squeeze)[..., None] * tissue.normals[None]
+    if transforms is not None:
+        from soma_cli.body.lbs import dual_quaternion_skinning, inverse_residual
+
+        for layer, rest in (("skin", tissue.skin_rest), ("muscle", tissue.muscle_rest)):
+            flesh = dual_quaternion_skinning(rest, tissue.flesh_weights, transforms)
+            correction = inverse_residual(flesh, rest, tissue.weights, transforms)
+            # a blend too degenerate to invert (never on a body pose) keeps the LBS flesh
+            correction = np.nan_to_num(correction)
+            size = np.linalg.norm(correction, axis=-1, keepdims=True)
+            correction *= FLESH_LIMIT_M * np.tanh(size / FLESH_LIMIT_M) / np.maximum(size, 1e-12)
+            if layer == "skin":
+                d_skin = d_skin + correction
+            else:
+                d_musc = d_musc + correction
 
     face, bary = tissue.binding
     d_muscles = transfer_muscle_displacement(face, bary, d_musc, tissue.faces)

@@ -117,6 +117,7 @@ class AnnotatorHandler(BaseHTTPRequestHandler):
     server: AnnotatorServer
     server_version = "soma-annotate"
     sys_version = ""
+    timeout = 30  # seconds: a client that stops sending (a body shorter than its Content-Length) is dropped
 
     # --- plumbing
 
@@ -213,16 +214,19 @@ class AnnotatorHandler(BaseHTTPRequestHandler):
         if content_type != "application/json":
             self._error(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "send the body as application/json")
             return None
-        length = self.headers.get("Content-Length")
-        if length is None or not length.isdigit():
-            self._error(HTTPStatus.LENGTH_REQUIRED, "a Content-Length header is required")
+        length = (self.headers.get("Content-Length") or "").strip()
+        # ASCII digits only: str.isdigit() also accepts digits such as '²' that int() refuses
+        if not (length.isascii() and length.isdigit()):
+            self._error(HTTPStatus.LENGTH_REQUIRED, "a Content-Length header (a number of bytes) is required")
             return None
-        if int(length) > MAX_BODY_BYTES:
+        size = int(length) if len(length) <= 18 else MAX_DRAIN_BYTES + 1  # int() of 4300+ digits raises
+        if size > MAX_BODY_BYTES:
+            shown = f"{size} bytes" if len(length) <= 18 else "a number of bytes too large to show"
             self._error(HTTPStatus.REQUEST_ENTITY_TOO_LARGE,
-                        f"the body is {int(length)} bytes; at most {MAX_BODY_BYTES} are accepted")
-            self._drop_body(min(int(length), MAX_DRAIN_BYTES))
+                        f"the body is {shown}; at most {MAX_BODY_BYTES} are accepted")
+            self._drop_body(min(size, MAX_DRAIN_BYTES))
             return None
-        raw = self.rfile.read(int(length))
+        raw = self.rfile.read(size)
         try:
             return json.loads(raw.decode("utf-8"), parse_constant=_refuse_constant)
         except (UnicodeDecodeError, ValueError, RecursionError) as error:

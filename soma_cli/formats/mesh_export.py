@@ -1,0 +1,153 @@
+"""The files of `soma export`: mesh sequences (OBJ, PLY), point caches (PC2) and GLB, one frame at a time.
+
+Every sink takes frames as they come (`add(frame, layer, vertices, colours)`: vertices (N, 3) metres, colours
+(N, 3) sRGB uint8 or None) and writes them at once, so a long motion streams to disk; `close()` finishes
+what needs the whole motion (the PC2 frame count, the GLB).
+Vertex order is the predictions store's, the same in every frame and every format; vertex normals are the
+area-weighted normals of the posed mesh (`geometry.mesh_ops.vertex_normals`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from soma_cli.geometry.mesh_ops import vertex_normals
+
+FORMAT_DOC = ("Export folders", """
+`soma export` writes one folder (-o DIR), atomically: into the hidden `.DIR.partial` beside it, renamed to
+DIR when complete. F below is the motion frame number, zero-padded to six digits (frames keep their
+numbers when --frames picks some); LAYER is skin, muscle, bone or muscles; VIEW is turntable or a camera
+name.
+
+obj
+    LAYER_F.obj per frame: `v x y z` (9 significant digits, metres), `vn` vertex normals, `f a//a b//b
+    c//c`; with --colors each vertex line carries its colour, `v x y z r g b` (r, g, b in [0, 1], the
+    common extension that MeshLab, Blender and trimesh read).
+ply
+    LAYER_F.ply per frame, binary little-endian: float32 x y z, float32 nx ny nz, with --colors uchar
+    red green blue alpha; faces as uchar count + int32 indices (written by trimesh).
+pc2
+    LAYER.pc2, a Point Cache 2 file of all frames (little-endian: "POINTCACHE2\\0", int32 version 1,
+    int32 points, float32 start frame = the first frame number, float32 sample rate = the --frames step,
+    int32 samples, then float32 x y z per point per sample), and LAYER.obj, the first frame as an OBJ with
+    the same vertex order, to apply the cache to.
+glb
+    motion.glb: every layer as one node per frame, switched by an animation (STEP keys on each frame
+    node's scale); see soma-export(1) for the structure.
+png
+    VIEW_F.png per frame: the chosen layers side by side, in --layer order, rendered by the capture
+    renderer (OpenCV rasteriser, Lambert shading with a light at the camera).
+mp4
+    VIEW.mp4 per view: the same images as a video (MPEG-4 part 2, FOURCC mp4v), at the motion's frame
+    rate divided by the --frames step.
+
+Every folder also holds export.json: {"format", "layers": {LAYER: {"vertices", "faces", "files"}},
+"frames": {"first", "last", "step", "count"} (the frame numbers written), "fps", "colors" (true or
+false), "color_scale_mm", "source" (the predictions store, or the model, motion and canonical store),
+"muscles": [{"name", "vertices": [first, end]}] (with the muscles layer: each muscle's vertex range),
+"views" (png and mp4 with --cameras: the cameras used), "retarget" (with --retarget: "pairs" of mapped
+joints [motion, subject], "dropped", "at_rest", "root_scale", "source_up", "subject_up")}.
+""")
+
+
+def write_frame_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
+                    colours: np.ndarray | None) -> None:
+    """One OBJ (formats.mesh.write_obj: positions to 9 significant digits, normals, optional colours (N, 3)
+    sRGB uint8, written as r g b in [0, 1])."""
+    from soma_cli.formats.mesh import write_obj
+
+    write_obj(path, vertices, faces, normals=normals, colors=None if colours is None else np.asarray(colours) / 255.0)
+
+
+def write_frame_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
+                    colours: np.ndarray | None) -> None:
+    """One binary PLY with float32 positions and normals, and uchar RGBA colours when given ((N, 3) sRGB
+    uint8; alpha 255), written by trimesh."""
+    import trimesh
+
+    rgba = None
+    if colours is not None:
+        rgba = np.concatenate([np.asarray(colours, np.uint8), np.full((len(colours), 1), 255, np.uint8)], axis=1)
+    mesh = trimesh.Trimesh(vertices=np.asarray(vertices, dtype=np.float64), faces=np.asarray(faces),
+                           vertex_normals=np.asarray(normals, dtype=np.float64), vertex_colors=rgba, process=False)
+    Path(path).write_bytes(mesh.export(file_type="ply", encoding="binary", vertex_normal=True))
+
+
+class MeshSequence:
+    """LAYER_F.obj or LAYER_F.ply per frame in `folder`."""
+
+    def __init__(self, folder: Path, suffix: str, faces: dict[str, np.ndarray]):
+        self.folder = Path(folder)
+        self.suffix = suffix
+        self.faces = faces
+        self.write = write_frame_obj if suffix == "obj" else write_frame_ply
+        self.files = 0
+
+    def add(self, frame: int, layer: str, vertices: np.ndarray, colours: np.ndarray | None) -> None:
+        faces = self.faces[layer]
+        self.write(self.folder / f"{layer}_{frame:06d}.{self.suffix}", vertices, faces,
+                   vertex_normals(vertices, faces), colours)
+        self.files += 1
+
+    def close(self) -> None:
+        pass
+
+    def abort(self) -> None:
+        pass
+
+
+class PointCacheSequence:
+    """LAYER.pc2 (all frames) and LAYER.obj (the first frame) per layer in `folder`."""
+
+    def __init__(self, folder: Path, faces: dict[str, np.ndarray], n_vertices: dict[str, int], first_frame: int,
+                 step: int):
+        from soma_cli.formats.pc2 import Pc2Writer
+
+        self.folder = Path(folder)
+        self.faces = faces
+        self.writers = {layer: Pc2Writer(self.folder / f"{layer}.pc2", n_vertices[layer], first_frame, step)
+                        for layer in faces}
+        self.files = 2 * len(faces)
+        self._topology_written: set[str] = set()
+
+    def add(self, frame: int, layer: str, vertices: np.ndarray, colours: np.ndarray | None) -> None:
+        if layer not in self._topology_written:
+            faces = self.faces[layer]
+            write_frame_obj(self.folder / f"{layer}.obj", vertices, faces, vertex_normals(vertices, faces), colours)
+            self._topology_written.add(layer)
+        self.writers[layer].add(np.asarray(vertices)[None])
+
+    def close(self) -> None:
+        for writer in self.writers.values():
+            writer.close()
+
+    def abort(self) -> None:
+        self.close()
+
+
+class GlbSequence:
+    """motion.glb in `folder` with every layer (formats.gltf)."""
+
+    def __init__(self, folder: Path, faces: dict[str, np.ndarray], n_vertices: dict[str, int], fps: float,
+                 colours: bool, base_colours: dict[str, tuple]):
+        from soma_cli.formats.gltf import GlbSequenceWriter
+
+        self.writer = GlbSequenceWriter(Path(folder) / "motion.glb", fps)
+        self.faces = faces
+        for layer in faces:
+            self.writer.add_layer(layer, faces[layer], n_vertices[layer], colours=colours,
+                                  base_colour=base_colours.get(layer, (0.8, 0.8, 0.8)))
+        self.files = 1
+
+    def add(self, frame: int, layer: str, vertices: np.ndarray, colours: np.ndarray | None) -> None:
+        normals = vertex_normals(vertices, self.faces[layer])
+        normals[~normals.any(axis=1)] = (0.0, 1.0, 0.0)  # a vertex in no triangle: glTF wants unit normals
+        self.writer.add(layer, frame, vertices, normals, colours)
+
+    def close(self) -> None:
+        self.writer.close()
+
+    def abort(self) -> None:
+        self.writer.abort()
