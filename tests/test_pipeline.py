@@ -60,6 +60,23 @@ def test_pipeline_on_tiny_subject(tiny_subject, tmp_path):
     assert np.median(bind_err) <= 0.5 and bind_err.max() <= 2.0
     assert bound.mean() > 0.5
 
+    # the learning half of the main job: train on the training shot, eval on the test shot, OBJ export
+    report = json.loads((work / "eval.json").read_text())
+    rows = {(row["shot"], row["method"]): row for row in report["rows"]}
+    assert ("all", "LBS") in rows and ("all", "soma") in rows
+    lbs, model = rows[("all", "LBS")], rows[("all", "soma")]
+    assert lbs["observations"] == model["observations"] > 1000
+    # the LBS row is the residuals' own size: |B delta| over the visible landmarks
+    assert 1.0 < lbs["mpme_mm"] < 30.0 and model["mpme_mm"] > 0
+    assert model["truth_skin_mean_mm"] is not None and lbs["truth_skin_mean_mm"] is not None
+    assert "MPME" in r.stderr and "LBS" in r.stderr  # the table, last thing on stderr
+    import trimesh
+
+    objs = sorted((work / "export").glob("*/skin_*.obj"))
+    assert len(objs) == len(open_store(work / "bicep_curls_2.residuals.zarr", "residuals").read("features"))
+    mesh = trimesh.load(objs[0], process=False)
+    assert len(mesh.vertices) == len(skin)
+
 
 def test_info_on_every_store_kind_the_pipeline_writes(tiny_subject, tmp_path):
     """`soma info` on a store of every kind written so far (detections, tracks, canonical, residuals, truth)."""
@@ -85,23 +102,6 @@ def test_info_on_every_store_kind_the_pipeline_writes(tiny_subject, tmp_path):
         assert info["kind"] == kind and info["arrays"] and info["bytes_on_disk"] > 0
         text = run("info", path)
         assert f"{kind} store" in text.stdout
-
-    # the learning half of the main job: train on the training shot, eval on the test shot, OBJ export
-    report = json.loads((work / "eval.json").read_text())
-    rows = {(row["shot"], row["method"]): row for row in report["rows"]}
-    assert ("all", "LBS") in rows and ("all", "soma") in rows
-    lbs, model = rows[("all", "LBS")], rows[("all", "soma")]
-    assert lbs["observations"] == model["observations"] > 1000
-    # the LBS row is the residuals' own size: |B delta| over the visible landmarks
-    assert 1.0 < lbs["mpme_mm"] < 30.0 and model["mpme_mm"] > 0
-    assert model["truth_skin_mean_mm"] is not None and lbs["truth_skin_mean_mm"] is not None
-    assert "MPME" in r.stderr and "LBS" in r.stderr  # the table, last thing on stderr
-    import trimesh
-
-    objs = sorted((work / "export").glob("*/skin_*.obj"))
-    assert len(objs) == len(open_store(work / "bicep_curls_2.residuals.zarr", "residuals").read("features"))
-    mesh = trimesh.load(objs[0], process=False)
-    assert len(mesh.vertices) == len(skin)
 
 
 def test_batch_eval_and_ablations_examples(tiny_subject, tmp_path):

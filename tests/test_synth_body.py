@@ -422,7 +422,11 @@ def test_tissue_sweep_full(tissue, layers, muscles, body):
     covered = np.concatenate([m.region for m in muscles])
     elsewhere = np.setdiff1d(np.arange(layers.muscle.shape[0]), covered)
     assert np.all(truth.d_musc[:, elsewhere] == 0.0)
-    assert np.all(np.linalg.norm(truth.d_skin[-1] - truth.d_musc[-1], axis=1) <= 0.4 * layers.fat + 1e-12)
+    # the skin's own motion is along the offset normal: inward (the crease squeeze) at most 40% of the fat
+    own = truth.d_skin[-1] - truth.d_musc[-1]
+    along = np.einsum("nk,nk->n", own, layers.normals)
+    np.testing.assert_allclose(np.linalg.norm(own, axis=1), np.abs(along), atol=1e-12)
+    assert np.all(-along <= 0.4 * layers.fat + 1e-12)
 
 
 def test_tissue_sweep_tiny(tiny_tissue, tiny_layers, tiny_muscles, tiny):

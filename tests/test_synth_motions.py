@@ -305,7 +305,7 @@ def test_mocap_error_has_the_documented_size_and_is_smooth(motions, skeleton):
     assert np.array_equal(m.local_rotations, motions["walking", 0].local_rotations)
 
 
-def test_default_mocap_error_moves_joints_about_a_centimetre(motions, skeleton):
+def test_default_mocap_error_moves_joints_a_few_millimetres(motions, skeleton):
     errors = []
     for exercise in M.EXERCISES:
         m = motions[exercise, 0]
@@ -315,7 +315,7 @@ def test_default_mocap_error_moves_joints_about_a_centimetre(motions, skeleton):
         errors.append(np.linalg.norm(true - seen, axis=-1).mean() * 1000)
     print("\nmean joint position error of the default mocap error model (mm): "
           + ", ".join(f"{e}: {v:.1f}" for e, v in zip(M.EXERCISES, errors)))
-    assert 5.0 < np.mean(errors) < 13.0
+    assert 2.5 < np.mean(errors) < 8.0  # 4.1 mm measured at 0.25 + 0.25 deg
 
 
 def test_min_duration_fits_every_exercise_and_seed(skeleton):

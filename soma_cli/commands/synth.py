@@ -35,7 +35,7 @@ def synth(
     marker suit (xatlas atlas, markers drawn in 3D tangent space), a calibrated studio, the paper's
     exercises as BVH motions (the motion.bvh of a shot carries a mocap error of 0.25 deg per joint, jitter
     plus a slow bias; the true motion is in truth/), a pose-driven true soft-tissue deformation (muscle
-    bellies bulging with joint angle and the shot's load, flesh ridges beside the creases, and flesh posed
+    bellies bulging with joint angle and the shot's load, fat squeezed in the creases, and flesh posed
     by dual-quaternion skinning with diffused weights: the pose correctives LBS lacks), rendered videos (one per
     camera per shot, MJPG AVI) and the truth store truth/truth.zarr (true landmarks, per-camera visibility
     and 2D corners, true canonical residuals and displacements, marker -> muscle assignment).

@@ -31,11 +31,6 @@ Skin:
    joint with offset normal n moves inward along -n by
    FAT_COMPRESSION x fat x min(1, sum over joints of g(theta / full angle) exp(-(x / width)^2) max(0, n.c)^2),
    at most FAT_COMPRESSION of the fat: the skin never reaches the muscle layer.
-   The flesh pushed out of the crease piles up beside it (passive soft tissue: a function of pose only, not
-   of load): the same skin vertices move outward along +n by
-   FLESH_BULGE_MM[joint] x g(theta / full angle) exp(-((|x| - 1.5 width) / width)^2) max(0, n.c),
-   a ridge on both sides of the crease on the flexion side, what LBS (rigid skin around a hinge) misses
-   most; it only thickens the fat, so no prism inverts.
 Flesh that is not LBS:
 4. (with `transforms`) Real flesh neither shrinks around a bent or twisted joint as linear blend skinning
    does (the candy wrapper) nor follows a joint only where a rigger's weights say: it responds over a
@@ -51,7 +46,7 @@ Individual muscles:
    (transfer_muscle_displacement).
 
 Calibration (defaults): at full flexion and load 1 the biceps belly rises ~15 mm, the quadriceps ~15 mm,
-glutes, hamstrings and calves ~12 mm; the flesh ridges beside the creases 12-20 mm; the diffused
+glutes, hamstrings and calves ~12 mm; the diffused
 dual-quaternion flesh adds the broad pose correctives. On the demo subject LBS of the bind layers under the
 mocap BVH is then off by 7.2 mm on average and 17.2 mm at the 90th percentile (the paper's real captures:
 13.1 / 26.0 mm), three quarters of it soft tissue the model can learn, the rest mocap pose error.
@@ -86,10 +81,6 @@ CREASE_JOINTS: dict[str, tuple[str, float]] = {
 }
 """Joints whose crease squeezes the fat: joint -> (the joint at the end of its child bone, crease width (m))."""
 
-FLESH_BULGE_MM: dict[str, float] = {
-    "LeftForeArm": 18.0, "LeftLeg": 20.0, "LeftUpLeg": 20.0, "LeftArm": 16.0, "LeftFoot": 6.0,
-}
-"""Peak outward displacement (mm) of the flesh ridge beside each crease at full flexion (right: the mirror)."""
 
 FLESH_LIMIT_M = 0.04
 """Step 4's correction saturates smoothly at this length (|c| -> L tanh(|c| / L)): where the diffused weights
@@ -125,7 +116,6 @@ class TissueParameters:
     full_angle_deg: dict[str, float] = field(default_factory=lambda: dict(FULL_ANGLE_DEG))
     tangential_ratio: float = TANGENTIAL_RATIO
     fat_compression: float = FAT_COMPRESSION
-    flesh_bulge_mm: dict[str, float] = field(default_factory=lambda: dict(FLESH_BULGE_MM))
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,7 +124,7 @@ class Tissue:
     unit pattern (K, 3)); drivers: per muscle the joint indices whose angles add up to theta and the full
     angle (rad); bulge: (n_muscles,) peak amplitude (m); limits: (n_muscles,) the `safe_amplitude` of each
     pattern (m); creases: per crease joint (joint index, bone direction e (3,), full angle (rad), vertices
-    (C,), along-bone distance (C,), width (m), normals (C, 3), flesh ridge amplitude (m)); fat,
+    (C,), along-bone distance (C,), width (m), normals (C, 3)); fat,
     muscle_thickness, normals: (N,), (N,), (N, 3) of the layers; binding: (face (Nm,), bary (Nm, 3)) of the
     muscle vertices on the muscle layer; muscle_offsets: (n_muscles + 1,) row ranges of each muscle in the
     concatenated muscle vertices; skin_rest, muscle_rest (N, 3), weights and flesh_weights (N, J): the bind
@@ -331,9 +321,9 @@ def build_tissue(body, layers, muscles, parameters: TissueParameters | None = No
             e /= np.linalg.norm(e)
             offset = layers.skin - positions[j]
             along = offset @ e
-            near = np.flatnonzero((np.abs(along) < 4.0 * width) & (np.linalg.norm(offset, axis=1) < 4.0 * width))
+            near = np.flatnonzero((np.abs(along) < 3.0 * width) & (np.linalg.norm(offset, axis=1) < 4.0 * width))
             creases.append((j, e, np.radians(parameters.full_angle_deg[left]), near, along[near], width,
-                            layers.normals[near], 1e-3 * parameters.flesh_bulge_mm.get(left, 0.0)))
+                            layers.normals[near]))
     all_vertices = np.concatenate([m.vertices for m in muscles]) if muscles else np.zeros((0, 3))
     face, bary, _ = bind_muscle_vertices(layers.muscle, layers.faces, all_vertices)
     offsets = np.concatenate([[0], np.cumsum([len(m.vertices) for m in muscles])]).astype(np.int64)
@@ -398,20 +388,16 @@ def true_displacements(tissue: Tissue, local_rotations, load=1.0, transforms=Non
     d_musc = saturate_inward(d_musc, tissue.normals, tissue.muscle_thickness)
 
     squeeze = np.zeros((n_frames, tissue.n_vertices))
-    ridge = np.zeros((n_frames, tissue.n_vertices))
-    for j, e, full, near, along, width, normals, flesh in tissue.creases:
+    for j, e, full, near, along, width, normals in tissue.creases:
         bend = rotations[:, j] @ e - e  # (T, 3)
         across = bend - (bend @ e)[:, None] * e
         length = np.linalg.norm(across, axis=1, keepdims=True)
         side = np.divide(across, length, out=np.zeros_like(across), where=length > 1e-9)
-        facing = np.clip(normals @ side.T, 0.0, None).T  # (T, C)
-        flexion = smoothstep(angles[:, j] / full)[:, None]
-        squeeze[:, near] += np.exp(-(along / width) ** 2)[None] * facing ** 2 * flexion
-        beside = np.exp(-((np.abs(along) - 1.5 * width) / width) ** 2)
-        ridge[:, near] += flesh * beside[None] * facing * flexion
+        facing = np.clip(normals @ side.T, 0.0, None).T ** 2  # (T, C)
+        squeeze[:, near] += np.exp(-(along / width) ** 2)[None] * facing * smoothstep(angles[:, j] / full)[:, None]
     # overlapping creases never squeeze more than FAT_COMPRESSION of the fat
     squeeze = np.minimum(squeeze, 1.0) * (tissue.fat_compression * tissue.fat)[None]
-    d_skin = d_musc + (ridge - squeeze)[..., None] * tissue.normals[None]
+    d_skin = d_musc - squeeze[..., None] * tissue.normals[None]
     if transforms is not None:
         from soma_cli.body.lbs import dual_quaternion_skinning, inverse_residual
 
