@@ -9,21 +9,11 @@ with the reason when either is missing. Playwright's own browser download is not
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
-
-try:
-    from playwright.sync_api import sync_playwright
-except ImportError:
-    pytest.skip("the playwright Python package is not installed (pip install playwright)", allow_module_level=True)
-if not CHROMIUM.exists():
-    pytest.skip(f"chromium is not installed at {CHROMIUM} (apt-get install -y chromium)", allow_module_level=True)
+from browser import CHROMIUM, CHROMIUM_ARGS, sync_playwright  # noqa: E402  (skips without Chromium)
 
 from test_annotate import SPLIT_CORNERS, SPLIT_ID, WHOLE, make_subject, start_serving, whole_corners  # noqa: E402
 

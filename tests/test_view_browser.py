@@ -11,21 +11,11 @@ so that its server-side state can be read. Needs Debian's chromium (`apt-get ins
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
-
-try:
-    from playwright.sync_api import sync_playwright
-except ImportError:
-    pytest.skip("the playwright Python package is not installed (pip install playwright)", allow_module_level=True)
-if not CHROMIUM.exists():
-    pytest.skip(f"chromium is not installed at {CHROMIUM} (apt-get install -y chromium)", allow_module_level=True)
+from browser import CHROMIUM, CHROMIUM_ARGS, sync_playwright  # noqa: E402  (skips without Chromium)
 
 from test_view import FRAMES, build_stores, decode_glb, open_data  # noqa: E402
 
