@@ -32,6 +32,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("infer", "infer", "infer"),
     ("eval", "eval", "evaluate"),
     ("export", "export", "export"),
+    ("figure", "figure", "figure"),
     ("view", "view", "view"),
 ]
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import DATA, REPO
+from render_checks import silhouette as _silhouette
 from test_model import limb
 from test_train_infer_cmd import JOINTS, limb_rotations, manifest, one_line_error, run_together, write_canonical
 
@@ -446,31 +447,6 @@ def test_glb_passes_the_khronos_validator(data):
                             cwd=os.environ["GLTF_VALIDATOR_DIR"], timeout=120)
     issues = json.loads(result.stdout)
     assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
-
-
-def _silhouette(image, vertices, faces, camera):
-    """The rendered mask (pixels that are not background) against the projected mesh: every projected vertex
-    inside the mask (1 px tolerance at the rim), and the mask against the projected triangles filled by
-    OpenCV's polygon filler (an independent rasteriser) -> their intersection over union."""
-    import cv2
-
-    from soma_cli.synth.render import project_points
-
-    mask = (image != BACKGROUND).any(axis=2)
-    pixels, depth = project_points(vertices, camera)
-    height, width = mask.shape
-    assert (depth > 0).all()
-    near = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-    inside = ((pixels[:, 0] > -0.5) & (pixels[:, 0] < width - 0.5)
-              & (pixels[:, 1] > -0.5) & (pixels[:, 1] < height - 0.5))
-    assert inside.sum() >= 0.9 * len(vertices)
-    columns, rows = np.rint(pixels[inside]).astype(int).T
-    assert near[rows, columns].all(), pixels[inside][~near[rows, columns]]
-    drawn = np.zeros(mask.shape, np.uint8)
-    for triangle in faces:
-        cv2.fillPoly(drawn, [np.rint(pixels[triangle] * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
-    drawn = drawn.astype(bool)
-    return (mask & drawn).sum() / (mask | drawn).sum(), mask.sum()
 
 
 def test_png_turntable_and_studio_cameras_cover_the_projected_mesh(data):

@@ -25,6 +25,23 @@ LAYER_COLOURS = {"skin": (0.87, 0.72, 0.62), "muscle": (0.78, 0.27, 0.25), "bone
 TURNTABLE_RADIUS_MARGIN = 1.1  # the sphere around the first frame grows by this much, so moving limbs stay inside
 
 
+def render_layer(layer: str, vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray | None, camera,
+                 background=None) -> np.ndarray:
+    """One layer's panel: vertices (N, 3) world metres, faces (F, 3), colours (N, 3) sRGB uint8 or None (the
+    layer's LAYER_COLOURS), camera (what `synth.render.camera_arrays` reads) -> (H, W, 3) uint8 BGR, ready for
+    cv2.imwrite; background: a BGR colour 0-255 (default: the renderer's grey)."""
+    from soma_cli.synth.render import DEFAULT_BACKGROUND, render_vertex_colours
+
+    vertices = np.asarray(vertices, dtype=np.float64)
+    # OpenCV files are BGR: the colours go in reversed, sRGB uint8 or the layer's colour in [0, 1]
+    if colours is None:
+        bgr = np.broadcast_to(np.array(LAYER_COLOURS.get(layer, (0.8, 0.8, 0.8)))[::-1], vertices.shape)
+    else:
+        bgr = np.ascontiguousarray(np.asarray(colours, dtype=np.uint8)[:, ::-1])
+    return render_vertex_colours(vertices, faces, bgr, camera,
+                                 background=DEFAULT_BACKGROUND if background is None else background)
+
+
 class RenderSequence:
     """PNG files (`VIEW_F.png`) or MP4 videos (`VIEW.mp4`) of the chosen layers.
 
@@ -71,14 +88,7 @@ class RenderSequence:
         return {TURNTABLE: turntable_camera(centre, self.radius, angle, self.size[0], self.size[1])}
 
     def _draw(self, layer: str, vertices: np.ndarray, colours, camera) -> np.ndarray:
-        from soma_cli.synth.render import render_vertex_colours
-
-        # OpenCV files are BGR: the colours go in reversed, sRGB uint8 or the layer's colour in [0, 1]
-        if colours is None:
-            bgr = np.broadcast_to(np.array(LAYER_COLOURS.get(layer, (0.8, 0.8, 0.8)))[::-1], vertices.shape)
-        else:
-            bgr = np.ascontiguousarray(np.asarray(colours, dtype=np.uint8)[:, ::-1])
-        return render_vertex_colours(vertices, self.layers[layer], bgr, camera)
+        return render_layer(layer, vertices, self.layers[layer], colours, camera)
 
     def _write(self, view: str, frame: int, image: np.ndarray) -> None:
         import cv2
