@@ -234,6 +234,47 @@ def test_hand_made_atlas_with_a_mirrored_island_and_a_seam():
     assert face_n[0] == -1 and np.isnan(bary_n).all()
 
 
+def test_reads_with_a_long_extrapolation_beyond_a_chart_border_are_refused():
+    """A flat 10 cm square, one UV island of 80 x 80 px (1.25 mm per px). A read whose corner lies d px
+    beyond the island's right border is continued d x 1.25 mm in the plane (`corner_extrapolation`); the
+    atlas search keeps it below DEFAULT_MAX_EXTRAPOLATION_M (2 mm) and refuses it above, counted in the
+    report, so that the marker stays missing for a manual annotation."""
+    vertices = np.array([[0, 0, 0], [0.1, 0, 0], [0.1, 0.1, 0], [0, 0.1, 0]], dtype=np.float64)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    corner_uv = 0.1 + 8.0 * vertices[faces][..., :2]
+    width = height = 100                       # the island spans pixels 9.5 .. 89.5 in x and y
+    assert A.DEFAULT_MAX_EXTRAPOLATION_M == 2e-3
+
+    def read(beyond_px):
+        # upright on the surface (seen from +z, outside): TL, TR, BR, BL clockwise with y down in the atlas;
+        # TR and BR lie beyond_px right of the border x = 89.5
+        right = 89.5 + beyond_px
+        return np.array([[[right - 20, 30], [right, 30], [right, 50], [right - 20, 50]]], dtype=np.float64)
+
+    for beyond_px, kept in ((0.0, True), (0.5, True), (1.5, True), (1.7, False), (2.5, False)):
+        corners = read(beyond_px)
+        length = A.corner_extrapolation(corners, corner_uv, width, height, vertices, faces)
+        np.testing.assert_allclose(length[0], [0.0, beyond_px * 1.25e-3, beyond_px * 1.25e-3, 0.0], atol=1e-12)
+        face, bary = A.atlas_corners_to_surface(corners, corner_uv, width, height, vertices, faces)
+        on_border = A.surface_points(vertices, faces, face[0], bary[0])
+        np.testing.assert_allclose(on_border[1:3, 0], 0.1, atol=1e-7)   # projected back onto the border
+        detected, report = A.detections_to_markers([7], corners, corner_uv, width, height, vertices, faces,
+                                                   np.array([7]), np.array([0]))
+        assert len(detected) == int(kept), beyond_px
+        np.testing.assert_array_equal(report.extrapolated, [] if kept else [0])
+        assert len(report.off_surface) == len(report.mirrored) == 0
+    # farther than --snap-px (3 px) the read is off the surface, not extrapolated
+    _, report = A.detections_to_markers([7], read(3.5), corner_uv, width, height, vertices, faces,
+                                        np.array([7]), np.array([0]))
+    np.testing.assert_array_equal(report.off_surface, [0])
+    assert len(report.extrapolated) == 0
+    assert np.isnan(A.corner_extrapolation(read(3.5), corner_uv, width, height, vertices, faces)[0, 1])
+    # a larger limit keeps the 2.5 px read
+    detected, _ = A.detections_to_markers([7], read(2.5), corner_uv, width, height, vertices, faces,
+                                          np.array([7]), np.array([0]), max_extrapolation_m=0.005)
+    assert len(detected) == 1
+
+
 def test_closest_barycentrics_against_dense_sampling():
     rng = np.random.default_rng(4)
     tri = rng.normal(size=(300, 3, 3))

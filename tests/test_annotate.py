@@ -163,6 +163,45 @@ def test_manual_records_on_two_islands_merge(subject, tmp_path, capsys):
     assert json.loads(stdout)["manual"] == 1 and json.loads(stdout)["detected"] == 3
 
 
+def test_reads_reaching_far_beyond_a_chart_border_go_to_the_missing_list(tmp_path):
+    """One UV island (columns 0..319, 1.25 mm per texel), padding to its right. Marker 7 is drawn 2 texels
+    into the padding, marker 42 one: their right corners are continued 2.5 and 1.25 mm beyond the border.
+    Above 2 mm (soma_cli.anatomy.atlas.DEFAULT_MAX_EXTRAPOLATION_M) the read is refused with a warning and
+    its marker is listed missing, for manual corners; below, it is kept."""
+    import cv2
+
+    from soma_cli.formats.annotation import load_annotation
+    from soma_cli.formats.mesh import write_obj
+    from soma_cli.formats.suit import Suit, save_suit
+
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_1000)
+    image = np.full((HEIGHT, WIDTH), 255, np.uint8)
+    beyond = {7: (2, 40), 42: (1, 200)}                 # id -> (texels beyond the border, row)
+    for marker_id, (texels, row) in beyond.items():
+        column = 320 + texels - SIDE
+        image[row:row + SIDE, column:column + SIDE] = cv2.aruco.generateImageMarker(dictionary, marker_id, SIDE)
+    cv2.imwrite(str(tmp_path / "atlas.png"), image)
+    # 3D: X = 1.25 mm x column, Y = -1.25 mm x row; counter-clockwise seen from +Z (outside)
+    vertices = np.array([[0, 0, 0], [0.4, 0, 0], [0, -0.6, 0], [0.4, -0.6, 0]], dtype=float)
+    faces = np.array([[2, 3, 1], [2, 1, 0]])
+    uv = np.array([[0, 1], [320 / WIDTH, 1], [0, 0], [320 / WIDTH, 0]], dtype=float)
+    write_obj(tmp_path / "skin.obj", vertices, faces, uv=uv, uv_faces=faces)
+    save_suit(tmp_path / "suit.json", Suit("DICT_4X4_1000", 0.105, np.array([7, 42]), np.array([0, 0])))
+
+    out = tmp_path / "a.json"
+    r = run_soma("annotate", tmp_path / "atlas.png", "--mesh", tmp_path / "skin.obj", "--suit", tmp_path / "suit.json",
+                 "-o", out)
+    assert r.returncode == 0, r.stderr
+    manifest = json.loads(r.stdout)
+    assert (manifest["detected"], manifest["missing"], manifest["extrapolated_reads"]) == (1, 1, 1)
+    assert "1 detected markers have a corner beyond a chart border by more than 2 mm" in r.stderr
+    annotation = load_annotation(out)
+    assert annotation.missing.tolist() == [[7, 0]]
+    assert annotation.markers.ids.tolist() == [42]
+    # the kept read's right corners lie 1 texel beyond the border, where the detector saw them
+    np.testing.assert_allclose(annotation.markers.corners[0, 1:3, 0], 320.5, atol=0.3)
+
+
 @pytest.mark.parametrize("records, expected", [
     # 3 corners
     (lambda c: [{"id": 300, "instance": 0, "corners": [c[0], c[1], c[2], None]}],

@@ -6,6 +6,9 @@ the bundled MakeHuman body decimated to 2,500 vertices, its muscle and bone laye
 (soma_cli.synth.suit), the true corners as (face, barycentrics). Files are written in the subject folder
 layout (soma_cli.formats.subject), plus `true.annotation.json`: the atlas pixels of the true corners of
 every marker but three (declared missing), i.e. a perfect manual annotation.
+
+`tiny_synth_subject` (shared with tests/test_bind_manual.py) is the folder `soma synth --preset tiny
+--no-render` writes, for the end-to-end test against its truth store.
 """
 
 from __future__ import annotations
@@ -108,14 +111,30 @@ def synthetic_subject() -> dict:
     # the weights as the file holds them (entries <= 1e-6 dropped, rows renormalised)
     weights, _ = load_skin_weights(root / "layers/skin_weights.json", body.joint_names)
     true_weights = np.einsum("mck,mckj->mcj", corner_bary, weights[faces[corner_face]]).reshape(-1, n_joints)
-    owner = np.full(len(body.vertices), -1, dtype=np.int64)
-    for k, m in enumerate(muscles):
-        owner[m.region] = k
     return {"root": root, "annotation": root.parent / "true.annotation.json", "body": body, "layers": layers,
             "muscles": muscles, "faces": faces, "atlas": atlas, "layout": layout, "straddles": straddles,
             "corner_face": corner_face.reshape(-1), "corner_bary": corner_bary.reshape(-1, 3),
-            "true_corners": true_corners, "true_weights": true_weights, "weights": weights, "owner": owner,
+            "true_corners": true_corners, "true_weights": true_weights, "weights": weights,
             "skeleton": skeleton}
+
+
+@lru_cache(maxsize=1)
+def tiny_synth_subject() -> tuple[Path, str]:
+    """`soma synth DIR --preset tiny --no-render` (about a minute, once per process; shared with
+    tests/test_bind_manual.py) -> the subject folder and the manifest line soma synth printed."""
+    import os
+    import subprocess
+    import sys
+
+    reuse = os.environ.get("SOMA_TEST_TINY_SUBJECT")  # developers: a tiny subject built earlier (videos or not)
+    if reuse:
+        return Path(reuse), json.dumps({"kind": "subject", "path": str(Path(reuse).resolve())})
+    folder = Path(tempfile.mkdtemp(prefix="soma-tiny-")) / "tiny"
+    atexit.register(shutil.rmtree, folder.parent, True)
+    result = subprocess.run([sys.executable, "-m", "soma_cli", "synth", str(folder), "--preset", "tiny", "--no-render"],
+                            capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return folder, result.stdout.strip().splitlines()[-1]
 
 
 def bound_canonical(subject: dict) -> Path:
@@ -208,22 +227,21 @@ def test_bind_with_the_true_annotation_reproduces_the_true_landmarks(subject, ca
 
 
 def test_marker_muscle_map_agrees_with_the_muscles_under_the_true_corners(subject, canonical):
-    """A landmark whose skin triangle lies inside a muscle's region (all three vertices) is over that muscle;
-    one whose triangle and its neighbours touch no region is over none (its ray meets the bone layer first)."""
+    """A landmark whose skin face is in a muscle's top patch (its muscle-layer faces, the layers sharing
+    one topology) lies over that muscle; the others over none (their rays meet the bone layer first)."""
     _, store = canonical
     muscle_of = store.read("muscle_of")
-    faces, owner = subject["faces"], subject["owner"]
+    face_muscle = np.full(len(subject["faces"]), -1, dtype=np.int64)
+    for k, m in enumerate(subject["muscles"]):
+        face_muscle[m.region_faces] = k
+    truth = face_muscle[subject["corner_face"]]
     bound = store.read("marker_face") >= 0
-    corner_tri = owner[faces[subject["corner_face"]]]                               # (L, 3)
-    inside = bound & (corner_tri == corner_tri[:, :1]).all(axis=1) & (corner_tri[:, 0] >= 0)
-    ring = np.zeros(len(owner), dtype=bool)
-    ring[faces[(owner[faces] >= 0).any(axis=1)].ravel()] = True                     # regions grown by one ring
-    outside = bound & ~ring[faces[subject["corner_face"]]].any(axis=1)
-    assert inside.sum() >= 40 and outside.sum() >= 40, (inside.sum(), outside.sum())
-    agree_inside = np.mean(muscle_of[inside] == corner_tri[inside, 0])
-    agree_outside = np.mean(muscle_of[outside] == -1)
-    assert agree_inside >= 0.95, agree_inside
-    assert agree_outside >= 0.95, agree_outside
+    over, none = bound & (truth >= 0), bound & (truth < 0)
+    assert over.sum() >= 40 and none.sum() >= 40, (over.sum(), none.sum())
+    agree_over = np.mean(muscle_of[over] == truth[over])
+    agree_none = np.mean(muscle_of[none] == -1)
+    assert agree_over >= 0.95, agree_over
+    assert agree_none >= 0.9, agree_none
     assert store.attrs["n_landmarks_without_muscle"] == int((bound & (muscle_of < 0)).sum())
 
 
@@ -257,12 +275,11 @@ def test_bind_without_annotation_searches_the_atlas_and_warns(subject, tmp_path)
     assert np.isnan(p_bind[~landmarks]).all()
     error_mm = np.linalg.norm(p_bind[landmarks] - subject["true_corners"][landmarks], axis=1) * 1e3
     assert np.median(error_mm) <= 0.5, np.median(error_mm)
-    # corners of a marker a seam cuts, read beyond its chart's border (in the padding), are placed by
-    # continuing the border triangle's plane and can land several mm off; markers no seam cuts may not
-    whole = np.repeat(~subject["straddles"], 4)[landmarks]
-    # (1.5 mm before the small-marker re-reading of soma detect's decoder, which also reads atlas markers
-    # it used to miss, a few of them less sharply: 1.97 mm measured)
-    assert error_mm[whole].max() < 2.0, error_mm[whole].max()
+    # every bound corner, those of markers a seam cuts included: a read with a corner continued beyond its
+    # chart's border by more than 2 mm is refused (its marker stays missing), and the rest stay within 2 mm
+    # (1.97 mm measured, a corner of a small marker that no seam cuts)
+    assert error_mm.max() <= 2.0, error_mm.max()
+    assert found[subject["straddles"]].any()  # some seam-cut markers are still read, their corners continued
 
 
 def _bind_fails(subject, tmp_path, *args):
@@ -306,21 +323,15 @@ def test_bad_inputs_are_one_line_errors(subject, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not (Path(__file__).resolve().parents[1] / "soma_cli/commands/synth.py").exists(),
-                    reason="soma synth is not there yet")
 def test_bind_a_synth_subject(tmp_path):
-    """`soma synth --preset tiny --no-render | soma bind`: the subject folder soma synth writes binds, and the
-    bound landmarks match the truth store's true corners (about a minute: soma synth builds the whole subject).
-    The muscle check is looser than above: the truth names one muscle per marker, by a majority of its four
-    corner triangles' vertices, so corners at a region's edge count against it."""
-    import subprocess
-    import sys
-
-    folder = tmp_path / "tiny"
-    python = f"{sys.executable} -m soma_cli"
-    pipe = (f"{python} synth {folder} --preset tiny --no-render | "
-            f"{python} bind -o {tmp_path / 'tiny.canonical.zarr'}")
-    result = subprocess.run(pipe, shell=True, capture_output=True, text=True, timeout=300)
+    """`soma synth --preset tiny --no-render | soma bind`: the subject folder soma synth writes binds (its
+    manifest line on stdin names it), the landmarks found by searching the atlas match the truth's corners
+    (median <= 0.5 mm, max <= 2 mm: corners that would need a long extrapolation beyond a chart border are
+    refused, soma_cli.anatomy.atlas.DEFAULT_MAX_EXTRAPOLATION_M), and the per-landmark marker -> muscle map
+    agrees with the truth's corner_muscle (the muscle whose top patch holds the corner's face): >= 95% of
+    the bound landmarks over a muscle, >= 90% of those over none are -1."""
+    folder, synth_manifest = tiny_synth_subject()
+    result = run_soma("bind", "-o", tmp_path / "tiny.canonical.zarr", input=synth_manifest + "\n")
     record = manifest(result)
     store = open_store(record["path"], "canonical")
     truth = open_store(folder / "truth/truth.zarr", "truth")
@@ -331,12 +342,24 @@ def test_bind_a_synth_subject(tmp_path):
     bound = np.isfinite(store.read("p_bind")).all(axis=1)
     assert bound.mean() >= 0.6
     error_mm = np.linalg.norm(store.read("p_bind")[bound] - true_corners[bound], axis=1) * 1e3
+    print(f"\ndetected landmarks {bound.sum()} of {len(bound)}: p_bind error median {np.median(error_mm):.3f} mm, "
+          f"max {error_mm.max():.3f} mm")
     assert np.median(error_mm) <= 0.5, np.median(error_mm)
-    truth_muscle = np.repeat(truth.read("marker_muscle"), 4)
-    known = bound & (truth_muscle >= 0)
-    # the ray cast (bind) and the truth's region vote disagree at muscle borders; 0.66 measured with the
-    # re-reading decoder's larger set of bound markers (0.7 before)
-    assert np.mean(store.read("muscle_of")[known] == truth_muscle[known]) >= 0.65
-    none = bound & (truth_muscle < 0)
-    assert np.mean(store.read("muscle_of")[none] == -1) >= 0.9
+    assert error_mm.max() <= 2.0, error_mm.max()
 
+    assert store.attrs["muscle_names"] == truth.attrs["muscle_names"]
+    truth_muscle = truth.read("corner_muscle")
+    muscle_of = store.read("muscle_of")
+    over = bound & (truth_muscle >= 0)
+    none = bound & (truth_muscle < 0)
+    agree, agree_none = np.mean(muscle_of[over] == truth_muscle[over]), np.mean(muscle_of[none] == -1)
+    print(f"muscle agreement {agree:.1%} of {over.sum()} landmarks over a muscle, {agree_none:.1%} of "
+          f"{none.sum()} over none")
+    assert over.sum() >= 40 and none.sum() >= 40, (over.sum(), none.sum())
+    assert agree >= 0.95, agree
+    assert agree_none >= 0.9, agree_none
+    # the truth's marker_muscle is the muscle under at least 3 of the marker's 4 corners
+    per_marker = truth_muscle.reshape(-1, 4)
+    for marker_muscle, row in zip(truth.read("marker_muscle"), per_marker):
+        values, counts = np.unique(row[row >= 0], return_counts=True)
+        assert marker_muscle == (values[counts.argmax()] if len(values) and counts.max() >= 3 else -1)

@@ -27,7 +27,7 @@ The annotate flow, all pure functions (the command reads and writes the files):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -36,6 +36,11 @@ from soma_cli.formats.suit import DICTIONARY_SIZES  # ArUco dictionary name -> n
 
 DEFAULT_DICTIONARY = "DICT_4X4_1000"
 DEFAULT_SNAP_PX = 3.0
+# Detected corners beyond a chart border by more than this on the surface are refused (detections_to_markers).
+# Measured on the synthetic tiny subject (7 marker layouts, corner stretch ~1.4 mm per atlas pixel): corners
+# continued up to 2 mm beyond a border land at most 0.95 mm from the truth, 2-5 mm beyond up to 1.5 mm; 2 mm
+# is 1.4 px, well inside the 3 texels of gutter the synthetic atlas paints beyond each chart.
+DEFAULT_MAX_EXTRAPOLATION_M = 0.002
 MAX_LISTED = 10  # problems named one by one in an error message before "and N more"
 
 
@@ -417,8 +422,30 @@ def atlas_corners_to_surface(corners_px, corner_uv, width: int, height: int, ver
     corner lies just beyond the chart border, in the padding): the corner continues the nearest
     triangle's affine map beyond its border (its barycentrics there, some negative), which gives a 3D
     point in that triangle's plane near the true corner; the corner is that point's closest point on
-    the mesh, which may lie on the other side of the seam.
+    the mesh, which may lie on the other side of the seam. How far that continuation reaches is
+    `corner_extrapolation` (the atlas search refuses long ones).
     """
+    face, bary, _ = _corners_on_surface(corners_px, corner_uv, width, height, vertices, faces, snap_px)
+    return face, bary
+
+
+def corner_extrapolation(corners_px, corner_uv, width: int, height: int, vertices, faces,
+                         snap_px: float = DEFAULT_SNAP_PX) -> np.ndarray:
+    """How far each corner lies beyond the border of its UV triangle, on the surface: (M, 4) metres.
+
+    corners_px (M, 4, 2) etc. as `atlas_corners_to_surface` -> the 3D distance, in the plane of the
+    nearest UV triangle continued, from the corner's continued point to that triangle: 0 for a corner
+    inside a UV triangle, NaN for a corner not given or off every triangle by more than `snap_px`.
+    The error of an extrapolated corner grows with this length: beyond a chart border the atlas holds
+    only the few texels of gutter the texture was grown by, then padding, so a corner the detector
+    finds there is the meeting point of marker edges seen over a short stretch, and the continued
+    plane leaves the curved surface.
+    """
+    return _corners_on_surface(corners_px, corner_uv, width, height, vertices, faces, snap_px)[2]
+
+
+def _corners_on_surface(corners_px, corner_uv, width, height, vertices, faces, snap_px):
+    """`atlas_corners_to_surface` and `corner_extrapolation` in one pass -> face, bary, extrapolation (metres)."""
     corners_px = np.asarray(corners_px, dtype=np.float64)
     if len(np.asarray(corner_uv)) != len(faces):
         raise InputError(f"the atlas UVs cover {len(np.asarray(corner_uv))} faces but the skin mesh has {len(faces)}: "
@@ -426,11 +453,15 @@ def atlas_corners_to_surface(corners_px, corner_uv, width: int, height: int, ver
     shape = corners_px.shape[:-1]
     face, bary = atlas_points_to_surface(corners_px.reshape(-1, 2), corner_uv, width, height, snap_px,
                                          extrapolate=True)
+    extrapolation = np.where(face >= 0, 0.0, np.nan)
     outside = np.flatnonzero((face >= 0) & (np.where(face[:, None] >= 0, bary, 0.0).min(axis=1) < 0.0))
     if len(outside):
         beyond = surface_points(vertices, faces, face[outside], bary[outside])
+        triangles = np.asarray(vertices, dtype=np.float64)[np.asarray(faces, dtype=np.int64)[face[outside]]]
+        border = np.einsum("pk,pkd->pd", closest_barycentrics(beyond, triangles), triangles)
+        extrapolation[outside] = np.linalg.norm(beyond - border, axis=1)
         face[outside], bary[outside] = closest_points_on_mesh(vertices, faces, beyond)
-    return face.reshape(shape), bary.reshape(*shape, 3)
+    return face.reshape(shape), bary.reshape(*shape, 3), extrapolation.reshape(shape)
 
 
 def upright_markers(corners_3d, normals) -> np.ndarray:
@@ -470,6 +501,8 @@ def assign_instances(ids, centres, suit_ids, suit_instances, suit_positions=None
     ids = np.asarray(ids, dtype=np.int64).reshape(-1)
     suit_ids = np.asarray(suit_ids, dtype=np.int64).reshape(-1)
     suit_instances = np.asarray(suit_instances, dtype=np.int64).reshape(-1)
+    if len(ids) == 0:  # (0, k) centres cannot be reshaped to (0, -1)
+        return np.full(0, -1, dtype=np.int64)
     centres = np.asarray(centres, dtype=np.float64).reshape(len(ids), -1)
     if suit_positions is None:
         suit_positions = np.full((len(suit_ids), centres.shape[1]), np.nan)
@@ -514,6 +547,9 @@ class DetectionReport:
     """What `detections_to_markers` did with the reads (indices into the detector's output).
 
     off_surface: reads with a corner farther than snap_px from every UV triangle.
+    extrapolated: reads of suit ids, the right way round, with a corner beyond its UV triangle's border
+        by more than max_extrapolation_m on the surface (`corner_extrapolation`): seam-cut markers read
+        partly in the padding.
     mirrored: reads whose corners turn the wrong way on the surface (false reads of mirrored images).
     unassigned: reads of ids the suit does not have, or that no suit marker of that id took.
     """
@@ -521,11 +557,14 @@ class DetectionReport:
     off_surface: np.ndarray
     mirrored: np.ndarray
     unassigned: np.ndarray
+    extrapolated: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 def detections_to_markers(ids, corners_px, corner_uv, width: int, height: int, vertices, faces,
                           suit_ids, suit_instances, suit_positions=None, max_distance: float = np.inf,
-                          snap_px: float = DEFAULT_SNAP_PX) -> tuple[AtlasMarkers, DetectionReport]:
+                          snap_px: float = DEFAULT_SNAP_PX,
+                          max_extrapolation_m: float = DEFAULT_MAX_EXTRAPOLATION_M
+                          ) -> tuple[AtlasMarkers, DetectionReport]:
     """Detector reads -> detected AtlasMarkers with their instances, false reads removed.
 
     ids (D,), corners_px (D, 4, 2) from `detect_atlas_markers`; corner_uv (F, 3, 2), width, height the
@@ -533,7 +572,11 @@ def detections_to_markers(ids, corners_px, corner_uv, width: int, height: int, v
     and suit_positions (M, 3) approximate 3D marker centres on the bind mesh (metres; NaN rows allowed,
     see `assign_instances`).
     1. corners -> surface (`atlas_corners_to_surface`); a read with a corner off every triangle is
-       dropped;
+       dropped, and so is a read with a corner that lies beyond its UV triangle's border by more than
+       `max_extrapolation_m` on the surface (`corner_extrapolation`): such corners come from markers a
+       seam cuts, read partly in the atlas padding, whose error grows with the distance continued
+       beyond the border (see DEFAULT_MAX_EXTRAPOLATION_M); the marker is then missing, for a
+       manual annotation;
     2. reads that turn the wrong way on the surface are dropped (`upright_markers`): this is how the
        mirrored and the direct pass of the detector are reconciled;
     3. instances by position (`assign_instances` on the 3D centres); reads no suit marker takes are
@@ -541,19 +584,22 @@ def detections_to_markers(ids, corners_px, corner_uv, width: int, height: int, v
     """
     ids = np.asarray(ids, dtype=np.int64).reshape(-1)
     corners_px = np.asarray(corners_px, dtype=np.float64).reshape(len(ids), 4, 2)
-    face, bary = atlas_corners_to_surface(corners_px, corner_uv, width, height, vertices, faces, snap_px)
+    face, bary, extrapolation = _corners_on_surface(corners_px, corner_uv, width, height, vertices, faces, snap_px)
     on_surface = (face >= 0).all(axis=1)
+    short = on_surface & ~(extrapolation > max_extrapolation_m).any(axis=1)
     points = surface_points(vertices, faces, face.reshape(-1), bary.reshape(-1, 3)).reshape(len(ids), 4, 3)
     normals = unit_face_normals(vertices, faces)[np.maximum(face, 0)].sum(axis=1)
     upright = upright_markers(points, normals)
-    good = on_surface & upright
+    good = short & upright
     instances = np.full(len(ids), -1, dtype=np.int64)
     rows = np.flatnonzero(good)
     instances[rows] = assign_instances(ids[rows], points[rows].mean(axis=1), suit_ids, suit_instances,
                                        suit_positions, max_distance)
     kept = np.flatnonzero(instances >= 0)
+    # counted as extrapolated: reads that would otherwise be kept (the right way round, an id of the suit)
+    extrapolated = on_surface & ~short & upright & np.isin(ids, np.asarray(suit_ids, dtype=np.int64))
     report = DetectionReport(np.flatnonzero(~on_surface), np.flatnonzero(on_surface & ~upright),
-                             np.flatnonzero(good & (instances < 0)))
+                             np.flatnonzero(good & (instances < 0)), np.flatnonzero(extrapolated))
     return AtlasMarkers.make(ids[kept], instances[kept], corners_px[kept], manual=False), report
 
 

@@ -8,6 +8,9 @@ detections into the annotation JSON that `soma bind` reads.
 Choices where the paper says nothing:
 - every corner, detected or manual, must lie on a UV triangle of the bind mesh (within --snap-px):
   a detection with a corner in the atlas padding is dropped and counted, a manual corner there is refused;
+- a detection with a corner beyond its chart's border by more than 2 mm on the surface (a marker cut by a
+  seam, read partly in the padding) is dropped and counted too: the marker goes to the missing list, for
+  manual corners (`soma_cli.anatomy.atlas.DEFAULT_MAX_EXTRAPOLATION_M`);
 - manual markers must turn the right way on the surface (`soma_cli.anatomy.atlas.upright_markers`):
   corners clicked in mirrored order are refused, as mirrored detections are dropped;
 - from a --manual file only records with source "manual" are taken, so the output of an earlier run can
@@ -71,11 +74,13 @@ def annotate(
     """Locate the suit's markers in the texture atlas of the bind scan, detected and given by hand (paper 3.2).
 
     ArUco markers are detected in the atlas (sub-pixel corners) and merged with the corners given by hand
-    into the annotation JSON that `soma bind` reads. Markers cut by texture seams cannot be found by the detector: they are listed as missing, for
-    --manual corners or the web tool (--serve) to give. Every marker ends with exactly four corners in
-    OpenCV order (top-left, top-right, bottom-right, bottom-left of the marker image), each on a UV
-    triangle of the mesh. Prints one manifest line with the counts of detected, manual and missing
-    markers.
+    into the annotation JSON that `soma bind` reads. Markers cut by texture seams cannot be found by the
+    detector: they are listed as missing, for --manual corners or the web tool (--serve) to give; so are
+    markers read with a corner beyond a chart's border by more than 2 mm on the surface (read partly in the
+    atlas padding, such a corner is continued from one side of the seam and loses accuracy with the
+    distance). Every marker ends with exactly four corners in OpenCV order (top-left, top-right,
+    bottom-right, bottom-left of the marker image), each on a UV triangle of the mesh. Prints one manifest
+    line with the counts of detected, manual and missing markers.
     """
     if not serve:
         for name, value in (("--port", port), ("--host", host)):
@@ -128,6 +133,12 @@ def _log_detections(inputs: "AnnotateInputs", mesh: Path) -> None:
     if inputs.off_surface:
         log.warn(f"{inputs.atlas_path}: {inputs.off_surface} detected markers have a corner in the atlas padding "
                  f"(off every UV triangle of {mesh} by more than {inputs.snap_px:g} px): dropped")
+    if inputs.extrapolated:
+        from soma_cli.anatomy.atlas import DEFAULT_MAX_EXTRAPOLATION_M
+
+        log.warn(f"{inputs.atlas_path}: {inputs.extrapolated} detected markers have a corner beyond a chart border "
+                 f"by more than {DEFAULT_MAX_EXTRAPOLATION_M * 1e3:g} mm on the surface (cut by a seam, read partly "
+                 "in the atlas padding): dropped, listed missing for manual annotation")
     if inputs.mirrored:
         log.detail(f"{inputs.atlas_path}: {inputs.mirrored} mirrored reads dropped")
 
@@ -153,7 +164,8 @@ class AnnotateInputs:
     suit_markers: (M, 2) int64 (id, instance) in suit order. vertices (N, 3), faces (F, 3), corner_uv
     (F, 3, 2): the bind mesh. detected: AtlasMarkers of the reads that became suit markers;
     unassigned_ids (U,), unassigned_corners (U, 4, 2): reads of suit ids that no instance took (an id
-    printed several times can only be told apart by hand). off_surface, mirrored: counts of dropped reads.
+    printed several times can only be told apart by hand). off_surface, extrapolated, mirrored: counts of
+    dropped reads (`soma_cli.anatomy.atlas.DetectionReport`).
     """
 
     atlas_path: Path
@@ -172,6 +184,7 @@ class AnnotateInputs:
     unassigned_corners: np.ndarray
     off_surface: int
     mirrored: int
+    extrapolated: int = 0
 
 
 def load_inputs(atlas: Path, mesh: Path, suit: Path, inverted: bool, snap_px: float) -> AnnotateInputs:
@@ -200,7 +213,8 @@ def load_inputs(atlas: Path, mesh: Path, suit: Path, inverted: bool, snap_px: fl
     unassigned = report.unassigned[np.isin(ids[report.unassigned], suit_record.ids)]
     return AnnotateInputs(Path(atlas), int(width), int(height), image_bytes, image_type, suit_record.dictionary,
                           suit_markers, vertices, faces, corner_uv, float(snap_px), detected, ids[unassigned],
-                          corners[unassigned], len(report.off_surface), len(report.mirrored))
+                          corners[unassigned], len(report.off_surface), len(report.mirrored),
+                          len(report.extrapolated))
 
 
 def read_atlas_image(path: Path):
@@ -319,7 +333,8 @@ class AnnotateSession:
         return {"detected": len(markers) - n_manual, "manual": n_manual, "missing": int(len(self.annotation.missing)),
                 "markers": len(markers), "suit_markers": int(len(self.inputs.suit_markers)),
                 "unassigned_reads": int(len(self.inputs.unassigned_ids)),
-                "off_surface_reads": self.inputs.off_surface, "atlas": str(self.inputs.atlas_path)}
+                "off_surface_reads": self.inputs.off_surface, "extrapolated_reads": self.inputs.extrapolated,
+                "atlas": str(self.inputs.atlas_path)}
 
     def _atlas_reference(self) -> str:
         """The atlas path as the annotation stores it: relative to the output's folder."""

@@ -85,7 +85,10 @@ def bind(
     that holds it and its barycentrics there, p_k = l1 v_a + l2 v_b + l3 v_c (p_bind); its LBS weights are
     the same barycentric blend of the skin weights. Without an annotation the atlas is searched here (both
     reading directions; printed-twice ids told apart by the suit's marker positions) and the markers not
-    found stay unbound (NaN), with a warning: give them with soma annotate.
+    found stay unbound (NaN), with a warning: give them with soma annotate. Reads with a corner beyond a
+    chart's border by more than 2 mm on the surface are refused (markers cut by a seam, read partly in the
+    atlas padding: such a corner is continued from one side of the seam and loses accuracy with the
+    distance).
 
     3. Marker -> muscle: a ray from each landmark along the negative normal of its skin triangle; the first
     individual muscle it meets is the landmark's muscle. The bone layer is a barrier (a choice the paper
@@ -479,7 +482,14 @@ def _search_atlas(image, suit, template: Template, snap_px: float, inverted: boo
                                              max_distance=reach if suit.positions is not None else float("inf"),
                                              snap_px=snap_px)
     log.detail(f"atlas search: {len(ids)} reads, {len(detected)} suit markers; dropped {len(report.off_surface)} "
-               f"off the surface, {len(report.mirrored)} mirrored, {len(report.unassigned)} unassigned")
+               f"off the surface, {len(report.extrapolated)} extrapolated beyond a chart border, "
+               f"{len(report.mirrored)} mirrored, {len(report.unassigned)} unassigned")
+    if len(report.extrapolated):
+        from soma_cli.anatomy.atlas import DEFAULT_MAX_EXTRAPOLATION_M
+
+        log.warn(f"atlas search: {len(report.extrapolated)} reads have a corner beyond a chart border by more than "
+                 f"{DEFAULT_MAX_EXTRAPOLATION_M * 1e3:g} mm on the surface (markers cut by a seam): dropped, their "
+                 "markers stay missing")
     return detected
 
 
