@@ -73,6 +73,25 @@ writes a store under a temporary name beside it, so an interrupted command leave
 finished.
 """
 
+CLUSTER = """
+`soma detect`, `triangulate`, `filter`, `residuals` and `eval` split their work into independent tasks
+(frame ranges of one camera, time chunks, chunks of shots) of 100 ms or more. `--workers N` runs them on
+N local processes (default: the CPUs this process may use, at most the number of tasks). `--scheduler
+ADDRESS`, or DASK_SCHEDULER_ADDRESS, sends them to a Dask cluster instead:
+
+    dask scheduler --port 8786                                  # on one machine
+    dask worker tcp://HOST:8786 --nworkers 8 --nthreads 1       # on each machine: one per core
+    soma detect /data/subject/shots/walk/videos --scheduler tcp://HOST:8786
+
+Every worker must be able to import the same version of soma (install it in the workers' Python
+environment) and must see the inputs at the same absolute paths as the machine that runs the command (a
+shared file system). filter and residuals tasks write their chunks of the output store themselves, so
+there the output folder must be shared too; the other commands send their results back. Give workers one
+thread each (`--nthreads 1`): a task uses one core. The command's own process holds the output's lock,
+gathers the results and finishes the store. When a worker dies, Dask gives its tasks to the others (a
+task whose worker died three times fails the command); the result is the same as a one-process run's.
+"""
+
 COMPLETION = """
 Completion scripts for bash, zsh and fish are in the `completions/` folder of the source tree: they are
 what `_SOMA_COMPLETE=source_bash soma` prints (likewise `source_zsh` and `source_fish`). They ask soma
@@ -547,6 +566,7 @@ def main_page(command, ctx) -> str:
               *definition_list([(option_term(p, ctx), param_lines(p, ctx)) for p in options])]
     lines += [".SH COMMANDS", *_command_list(command, ctx, ())]
     lines += [".SH PIPES", *render_markup(PIPES)]
+    lines += [".SH RUNNING ON A CLUSTER", *render_markup(CLUSTER)]
     lines += exit_status_section()
     lines += [".SH ENVIRONMENT",
               *definition_list([(bold(n), render_markup(text, nested=True)) for n, text in ENVIRONMENT])]

@@ -325,6 +325,17 @@ def test_by_muscle_csv_report_file_and_plots(data, report):
         assert image.shape[0] > 200 and image.shape[1] > 300 and image[..., :3].std() > 0.05
 
 
+def test_two_workers_give_the_same_report(data, report):
+    """One chunk of 20 frames per task (6 tasks over the two shots) on two local processes: every number of
+    the one-process report (its chunk sums are added in the same order)."""
+    f, stores = data["folder"], data["stores"]
+    parallel = manifest(run_soma("eval", "--model", f / "soma", "--compare", f / "zero", "--by-muscle",
+                                 "--chunk-frames", "20", "--task-frames", "20", "--workers", "2", stores["held"],
+                                 stores["r1"]))
+    assert parallel["rows"] == report["rows"] and parallel["by_muscle"] == report["by_muscle"]
+    assert parallel["shots"] == report["shots"]
+
+
 def test_plot_figures_show_the_numbers(report):
     from soma_cli.evaluation.metrics import ErrorStats
     from soma_cli.evaluation.plots import error_distribution_figure, per_muscle_figure

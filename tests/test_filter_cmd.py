@@ -147,6 +147,21 @@ def test_chunked_equals_whole(planted, filtered, tmp_path):
         np.testing.assert_array_equal(chunked.read(name), filtered[1].read(name), err_msg=name)
 
 
+def test_two_workers_write_the_same_store(planted, filtered, tmp_path):
+    """Tasks of 2 chunks of 7 frames (5 tasks) on two local processes, each writing its chunks: the store of
+    one process with the default chunks (the same numbers, bit for bit) and the same counts."""
+    out = tmp_path / "parallel.tracks.zarr"
+    record = manifest(run_soma("filter", planted["input"], "--chunk-frames", "7", "--task-frames", "14",
+                               "--workers", "2", "-o", out))
+    parallel = open_store(out, "tracks")
+    for name in ("points", "reproj_error", "n_views", "changed"):
+        np.testing.assert_array_equal(parallel.read(name), filtered[1].read(name), err_msg=name)
+    assert parallel["points"].chunks[0] == 7
+    counts = ("removed_points", "removed_marker_frames", "filled_points", "median_changed_points")
+    assert {k: record[k] for k in counts} == {k: filtered[0][k] for k in counts}
+    assert parallel.attrs["filter_log"] == filtered[1].attrs["filter_log"]
+
+
 def test_steps_can_be_switched_off_and_read_from_stdin(planted, tmp_path):
     line = json.dumps({"kind": "tracks", "path": str(planted["input"])}) + "\n"
     out = tmp_path / "none.tracks.zarr"

@@ -146,6 +146,26 @@ def test_piped_residuals_recover_the_planted_displacement(shot, piped):
     assert record["median_delta_mm"] == pytest.approx(median_mm, abs=0.011)
 
 
+def test_two_workers_write_the_same_store(shot, piped, tmp_path):
+    """Tasks of one 16-frame chunk on two local processes, each writing its chunks, with a resampled motion
+    (the motion windows cut per chunk): the one-process store bit for bit."""
+    motion = write_motion(tmp_path / "motion_60hz.bvh", shot["body"], np.arange(int(N_FRAMES * 60 / TRACK_FPS)) / 60.0,
+                          metres_per_unit=1.0)
+    stores = {}
+    for workers in ("1", "2"):
+        out = tmp_path / f"w{workers}.residuals.zarr"
+        record = manifest(run_soma("residuals", shot["tracks"], "--bind", shot["canonical"], "--motion", motion,
+                                   "--bvh-units", "m", "--chunk-frames", "16", "--task-frames", "16",
+                                   "--workers", workers, "-o", out))
+        stores[workers] = (record, open_store(out, "residuals"))
+    (one, first), (two, second) = stores["1"], stores["2"]
+    assert first["delta"].shape[0] > 16 * 2 and first.attrs["resampled"]
+    for name in ("pose6d", "root_translation", "features", "transforms", "delta", "mask"):
+        assert np.array_equal(first.read(name), second.read(name), equal_nan=True), name
+    assert {k: v for k, v in one.items() if k != "path"} == {k: v for k, v in two.items() if k != "path"}
+    assert first.attrs["median_delta_mm"] == second.attrs["median_delta_mm"]
+
+
 def test_a_50hz_motion_is_resampled_to_the_25hz_tracks(shot, piped):
     """The same motion sampled at 50 Hz (in metres), in time chunks of 7 frames, gives the 25 Hz residuals;
     at 60 Hz (most track frames between two motion frames: slerp) it gives them within 0.2 mm (taking the

@@ -236,12 +236,15 @@ def apply_chunked(
     n_frames: int,
     chunk: int,
     halo: int | tuple[int, int],
+    frames: tuple[int, int] | None = None,
 ) -> Iterator[tuple[int, int, np.ndarray | tuple[np.ndarray, ...]]]:
     """Run a time filter chunk by chunk with bounded memory.
 
     fn: block (B, ...) -> array (B, ...) or tuple of arrays with time first; read(start, stop): frames
     [start, stop) of the input; n_frames: T; chunk: frames per chunk >= 1; halo: frames of context
-    before and after each chunk (an int for both, or (before, after))
+    before and after each chunk (an int for both, or (before, after)); frames: (first, last), only the
+    chunks of frames [first, last) (None: all; first a multiple of chunk gives the chunks of a whole
+    run, so parallel tasks can each take some and together equal it)
     -> yields (start, stop, output of fn for frames [start, stop)) for consecutive chunks.
     Each call of fn sees frames [start - before, stop + after) clipped to [0, T), and its output is
     trimmed back to [start, stop). With the halo the filter needs (`temporal_median_halo`,
@@ -254,8 +257,9 @@ def apply_chunked(
         raise ValueError(f"halo must be >= 0 frames, got {halo!r}")
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1 frame, got {chunk}")
-    for start in range(0, n_frames, chunk):
-        stop = min(n_frames, start + chunk)
+    first, last = (0, n_frames) if frames is None else (max(0, int(frames[0])), min(n_frames, int(frames[1])))
+    for start in range(first, last, chunk):
+        stop = min(last, start + chunk)
         block_start, block_stop = max(0, start - before), min(n_frames, stop + after)
         output = fn(read(block_start, block_stop))
         core = slice(start - block_start, stop - block_start)

@@ -5,22 +5,37 @@ The metrics are pure functions in `soma_cli.evaluation.metrics`; this module fin
 (models, their canonical template, residuals stores, a synthetic subject's truth), streams every store in
 time chunks through the models and the LBS baseline, adds the metrics up per shot and overall, and writes
 the report (one JSON manifest line, a table on stderr, optionally CSV, JSON and PNG figures).
+
+Parallel work: the time chunks of all shots, in order, are grouped into tasks (a long shot's chunks, or the
+chunks of several short shots) that run on local worker processes or Dask workers (`score_chunks`). There is
+no store to write, so each task returns its chunks' sums to the parent (histograms as their non-empty bins),
+and the parent adds them up chunk by chunk in the order one process would: the float sums come out the same
+bit for bit, so the report does not depend on the number of workers. A worker process loads the models, the
+template and the stores once and keeps them for its later tasks; in a one-process run that is this process,
+which reuses what it has loaded already.
 """
 
 from __future__ import annotations
 
 import math
 import sys
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
+from soma_cli.commands.options import scheduler_option, workers_option
 from soma_cli.errors import InputError
 from soma_cli.runtime import log
 
 DEFAULT_CHUNK_FRAMES = 64
+TASK_VERTEX_FRAMES = 1 << 17
+"""Default work of one parallel task: vertex-frames (frames x vertices) per method scored, in whole chunks.
+Scoring runs 50,000-80,000 vertex-frames per method per second on one CPU thread (the tiny template, LBS and
+one model, measured on a busy 2-core machine), so this is 1.5-2.5 s, well above a worker's start-up per task;
+a default chunk of 64 frames alone is more for a template of 2,000 vertices or more."""
 LBS = "LBS"
 ALL_SHOTS = "all"
 ALL_MUSCLES = "all"
@@ -72,9 +87,21 @@ def evaluate(
     chunk_frames: int = typer.Option(DEFAULT_CHUNK_FRAMES, "--chunk-frames", metavar="N", min=1,
                                      help="Frames per time chunk (memory: about 30 x N x vertices x 8 bytes)."),
     threads: int = typer.Option(1, "--threads", metavar="N", min=1,
-                                help="CPU threads of torch (1: fastest measured on a busy 2-core machine)."),
+                                help="CPU threads of torch in each worker process (1: fastest measured on a busy "
+                                     "2-core machine)."),
     device: str = typer.Option("auto", "--device", metavar="auto|cpu|cuda",
-                               help="Where to run the models: auto = cuda when a GPU is available."),
+                               help="Where to run the models: auto = cuda when a GPU is available (on a Dask "
+                                    "cluster: on each worker)."),
+    task_frames: Optional[int] = typer.Option(
+        None, "--task-frames", metavar="N", min=1, show_default=False,
+        help="Frames per parallel task: consecutive chunks, of one shot or of several short ones, until the task "
+             f"has N frames. Default: about {TASK_VERTEX_FRAMES:,} vertex-frames (frames x vertices) per method."),
+    workers: Optional[int] = typer.Option(
+        None, "--workers", "-j", metavar="N", min=1, show_default=False,
+        help="Local worker processes, each scoring one of the tasks at a time. Default: on the CPU, the number "
+             "of CPUs this process may use, at most the number of tasks; on a GPU, 1. 1 runs in this process. "
+             "Ignored with --scheduler."),
+    scheduler: Optional[str] = scheduler_option("tasks", "the models, the canonical, residuals and truth stores"),
     force: bool = typer.Option(False, "--force", help="Replace existing --csv, --out and --plots files."),
 ) -> None:
     """Evaluate a model against the LBS baseline on residuals stores (paper section 5, supplementary
@@ -138,6 +165,11 @@ def evaluate(
     Output: one manifest line (kind "evaluation") holding models, shots, the rows (and by_muscle rows),
     keyed as the CSV columns (soma-formats(5), "Evaluation report"); the table on stderr follows the
     paper's Table 1 layout. Everything is deterministic (fixed chunk order, eval-mode networks).
+
+    Parallel work. The chunks of all shots are grouped into tasks (`--task-frames`: a long shot's chunks,
+    or several short shots) that run on local processes (`--workers`) or on a Dask cluster
+    (`--scheduler`; each worker loads the models once, on `--device` there). Their sums are added up in
+    chunk order, so the report is the same whatever the number of workers.
     """
     from soma_cli.formats.evaluation_report import write_csv, write_report
     from soma_cli.formats.manifest import emit
@@ -181,32 +213,68 @@ def evaluate(
     links = [None if no_truth else _truth_link(source, canonical, canonical_store, explicit_truth, truth)
              for source in sources]
 
-    # 2. The models.
+    # 2. The tasks: consecutive chunks (of one shot or several) of about task_frames frames.
+    from soma_cli.evaluation.metrics import ErrorStats
+    from soma_cli.runtime.parallel import absolute, default_workers, run_tasks, runs_here, scheduler_address
+
+    methods = [LBS, *labels]
+    template = _Template(canonical, list(canonical_store.attrs.get("muscle_names") or []))
+    want_groups = by_muscle or plots is not None
+    if task_frames is None:
+        task_frames = max(1, TASK_VERTEX_FRAMES // max(1, template.layers["skin"].shape[0] * len(methods)))
+    chunks = [(s, index) for s, source in enumerate(sources) for index in range(len(source.chunk_lengths()))]
+    groups, frames_in_group = [[]], 0
+    for s, index in chunks:
+        if frames_in_group >= task_frames:
+            groups.append([])
+            frames_in_group = 0
+        groups[-1].append((s, index))
+        frames_in_group += sources[s].chunk_lengths()[index]
+    setup = EvalSetup(
+        run=uuid.uuid4().hex, canonical=absolute(canonical_path), models=tuple(absolute(p) for p in model_paths),
+        residuals=tuple(absolute(s.path) for s in sources), chunk_frames=chunk_frames, device=device,
+        threads=threads, want_groups=want_groups,
+        truth=tuple(None if link is None else (absolute(link.path), link.shot, link.first, link.muscle_rows)
+                    for link in links))
+    tasks = [EvalTask(setup, tuple(group)) for group in groups if group]
+    address = scheduler_address(scheduler)
+
+    # 3. Score every chunk (here, or in worker processes, each loading the models once).
     import torch
 
     from soma_cli.commands.train import _device
-    from soma_cli.evaluation.metrics import ErrorStats
-    from soma_cli.model.checkpoint import load_model
 
     torch.set_num_threads(threads)
-    torch_device = _device(device)
-    models = [load_model(p, device=torch_device)[0] for p in model_paths]
-    methods = [LBS, *labels]
+    if address is None:
+        on_gpu = _device(device).type != "cpu"
+        if workers is None:
+            workers = 1 if on_gpu else default_workers(len(tasks))
+        if runs_here(len(tasks), workers, address):
+            from soma_cli.model.checkpoint import load_model
 
-    # 3. Stream every shot.
-    template = _Template(canonical, list(canonical_store.attrs.get("muscle_names") or []))
-    want_groups = by_muscle or plots is not None
-    per_shot = []
+            torch_device = _device(device)
+            models = [load_model(p, device=torch_device)[0] for p in model_paths]
+            _contexts[setup.key()] = _EvalContext(template, sources, links, models, torch_device)
+    per_shot = [{m: _Scores() for m in methods} for _ in sources]
     by_group = {m: [ErrorStats(*MUSCLE_BINS) for _ in range(template.n_groups if want_groups else 0)]
                 for m in methods}
-    for source, name, link in zip(sources, shot_names, links):
-        scores = {m: _Scores() for m in methods}
-        lengths = source.chunk_lengths()
-        with log.progress(f"eval {name}", total=sum(lengths), unit="frames") as advance:
-            for index in range(len(lengths)):
-                _score_chunk(source, index, link, template, models, methods, scores, by_group, torch_device)
-                advance(lengths[index])
-        per_shot.append(scores)
+    finished, next_chunk = {}, 0          # chunk results are added in chunk order (the float sums' order)
+    try:
+        with log.progress("evaluating", total=sum(sum(s.chunk_lengths()) for s in sources), unit="frames") as advance:
+            for index, results in run_tasks(score_chunks, tasks, workers=workers, scheduler=address):
+                for chunk, result in zip(tasks[index].chunks, results):
+                    finished[chunk] = result
+                while next_chunk < len(chunks) and chunks[next_chunk] in finished:
+                    s, chunk_index = chunks[next_chunk]
+                    scores, groups_of_chunk = _unpacked(finished.pop(chunks[next_chunk]), methods)
+                    for m in methods:
+                        per_shot[s][m].merge(scores[m])
+                        for total, part in zip(by_group[m], groups_of_chunk[m]):
+                            total.merge(part)
+                    advance(sources[s].chunk_lengths()[chunk_index])
+                    next_chunk += 1
+    finally:
+        _contexts.pop(setup.key(), None)
     overall = {m: _Scores() for m in methods}
     for scores in per_shot:
         for m in methods:
@@ -550,6 +618,145 @@ class _Scores:
         self.volume_sum += other.volume_sum
         for key in TRUTH_FIELDS:
             self.truth[key].merge(other.truth[key])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# one task: some chunks of the shots (runs in a worker process, or here)
+
+
+@dataclass(frozen=True)
+class EvalSetup:
+    """What a worker needs to score chunks: absolute paths of the canonical store, the models (--model first,
+    then --compare) and the residuals stores (in shot order); per shot its truth (truth store path, truth shot
+    name, first truth frame, muscle rows or None) or None; the chunking and torch settings. run: unique to
+    one soma eval run, the key of what a worker loads (a long-lived Dask worker must not score a later run
+    with models of the same path loaded earlier)."""
+
+    run: str
+    canonical: str
+    models: tuple
+    residuals: tuple
+    chunk_frames: int
+    device: str
+    threads: int
+    want_groups: bool
+    truth: tuple
+
+    def key(self) -> str:
+        return self.run
+
+
+@dataclass(frozen=True)
+class EvalTask:
+    """Chunks (shot index, chunk index) to score, in order."""
+
+    setup: EvalSetup
+    chunks: tuple
+
+
+@dataclass
+class _EvalContext:
+    """A process's loaded inputs for one EvalSetup: template, StoreResiduals and truth links per shot, models."""
+
+    template: object
+    sources: list
+    links: list
+    models: list
+    device: object
+
+
+_contexts: dict = {}
+
+
+def _context(setup: EvalSetup) -> _EvalContext:
+    """The inputs of `setup`, loaded on the first task of this process and kept for the next ones."""
+    key = setup.key()
+    if key not in _contexts:
+        from soma_cli.commands.train import _device
+        from soma_cli.formats.residual_source import StoreResiduals, canonical_arrays
+        from soma_cli.formats.store import open_store
+        from soma_cli.model.checkpoint import load_model
+
+        canonical_store = open_store(setup.canonical, "canonical")
+        template = _Template(canonical_arrays(canonical_store), list(canonical_store.attrs.get("muscle_names") or []))
+        sources = [StoreResiduals(p, canonical_store, setup.chunk_frames) for p in setup.residuals]
+        links = [None if t is None else _TruthLink(Path(t[0]), open_store(t[0], "truth"), t[1], t[2], t[3])
+                 for t in setup.truth]
+        device = _device(setup.device)
+        models = [load_model(p, device=device)[0] for p in setup.models]
+        _contexts.clear()                 # one setup at a time: a worker that moves on frees the last one
+        _contexts[key] = _EvalContext(template, sources, links, models, device)
+    return _contexts[key]
+
+
+def score_chunks(task: EvalTask) -> list:
+    """Worker: score the task's chunks -> for each chunk, the packed (`_packed`) sums of every method and,
+    with want_groups, its per-muscle tracking errors."""
+    import torch
+
+    from soma_cli.evaluation.metrics import ErrorStats
+
+    torch.set_num_threads(task.setup.threads)
+    context = _context(task.setup)
+    methods = [LBS, *[f"model {k}" for k in range(len(context.models))]]
+    n_groups = context.template.n_groups if task.setup.want_groups else 0
+    results = []
+    for s, index in task.chunks:
+        scores = {m: _Scores() for m in methods}
+        by_group = {m: [ErrorStats(*MUSCLE_BINS) for _ in range(n_groups)] for m in methods}
+        _score_chunk(context.sources[s], index, context.links[s], context.template, context.models, methods,
+                     scores, by_group, context.device)
+        results.append(_packed([scores[m] for m in methods], [by_group[m] for m in methods]))
+    return results
+
+
+def _pack_stats(stats) -> tuple:
+    """ErrorStats -> a tuple with its histogram as (non-empty bins, counts): a fraction of its 800 kB."""
+    import numpy as np
+
+    bins = None if stats.histogram is None else np.flatnonzero(stats.histogram)
+    return (stats.bin_mm, stats.n_bins, stats.total, stats.count, bins,
+            None if bins is None else stats.histogram[bins])
+
+
+def _unpack_stats(packed):
+    import numpy as np
+
+    from soma_cli.evaluation.metrics import ErrorStats
+
+    bin_mm, n_bins, total, count, bins, counts = packed
+    stats = ErrorStats(bin_mm, n_bins, total, count)
+    if bins is not None:
+        stats.histogram = np.zeros(n_bins, dtype=np.int64)
+        stats.histogram[bins] = counts
+    return stats
+
+
+def _packed(scores: list, groups: list) -> tuple:
+    """One chunk's per-method _Scores and per-muscle ErrorStats lists (method order) -> picklable and small."""
+    out = []
+    for s in scores:
+        fields = {name: getattr(s, name) for name in ("frames", "dre_sum", "dre_count", "outside", "vertex_frames",
+                                                      "volume_sum")}
+        out.append((fields, _pack_stats(s.tracking), {k: _pack_stats(v) for k, v in s.truth.items()}))
+    return out, [[_pack_stats(g) for g in group] for group in groups]
+
+
+def _unpacked(packed, methods) -> tuple[dict, dict]:
+    """`_packed` -> ({method: _Scores}, {method: [ErrorStats]}) keyed by this run's method names (LBS first,
+    then the models in order, as the worker scored them)."""
+    scores_part, groups_part = packed
+    scores, groups = {}, {}
+    for m, (fields, tracking, truth) in zip(methods, scores_part):
+        s = _Scores()
+        for name, value in fields.items():
+            setattr(s, name, value)
+        s.tracking = _unpack_stats(tracking)
+        s.truth = {k: _unpack_stats(v) for k, v in truth.items()}
+        scores[m] = s
+    for m, group in zip(methods, groups_part):
+        groups[m] = [_unpack_stats(g) for g in group]
+    return scores, groups
 
 
 def _score_chunk(source, index, link, template, models, methods, scores, by_group, device) -> None:

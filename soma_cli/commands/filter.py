@@ -1,15 +1,30 @@
-"""`soma filter`: the paper's 3D marker refinement of a tracks store (supplementary, "Marker Refinement")."""
+"""`soma filter`: the paper's 3D marker refinement of a tracks store (supplementary, "Marker Refinement").
+
+Parallel work: the frames are cut into tasks of whole output chunks (`--chunk-frames`), each read with the
+frames of context the filter needs. A task (`filter_frames`, on a local worker process or a Dask worker)
+writes its chunks of the output store itself and returns only its counts: the chunks are distinct, so
+tasks never write the same file, and the points do not travel back through the parent (or the scheduler).
+Each chunk is computed exactly as a one-process run computes it, so the store is the same bit for bit
+whatever the number of workers.
+"""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
 import typer
 
+from soma_cli.commands.options import scheduler_option, workers_option
 from soma_cli.errors import InputError
 from soma_cli.runtime import log
+
+TASK_LANDMARK_FRAMES = 1 << 16
+"""Default work of one parallel task: landmark-frames (frames x landmarks), in whole chunks. The filter runs
+60,000-190,000 landmark-frames/s (480 to 4,000 landmarks, measured), so this is 0.3-1 s, and the default
+chunk of 256 frames alone is more for a suit of 60 markers or more: then every chunk is a task."""
 
 
 def filter(  # noqa: A001 - the subcommand's name
@@ -31,7 +46,14 @@ def filter(  # noqa: A001 - the subcommand's name
     max_gap: int = typer.Option(2, "--max-gap", metavar="FRAMES", help="Longest gap filled (the paper's tau_max)."),
     median: bool = typer.Option(True, "--median/--no-median", help="Run the temporal median filter."),
     window: int = typer.Option(5, "--window", metavar="FRAMES", help="Median window, an odd number of frames."),
-    chunk_frames: int = typer.Option(256, "--chunk-frames", metavar="N", help="Frames per time chunk (memory)."),
+    chunk_frames: int = typer.Option(256, "--chunk-frames", metavar="N",
+                                     help="Frames per time chunk (memory, and the output's zarr chunk)."),
+    task_frames: Optional[int] = typer.Option(
+        None, "--task-frames", metavar="N", min=1, show_default=False,
+        help="Frames per parallel task, rounded up to whole chunks. Default: enough chunks for about "
+             f"{TASK_LANDMARK_FRAMES:,} landmark-frames (frames x landmarks)."),
+    workers: Optional[int] = workers_option("tasks"),
+    scheduler: Optional[str] = scheduler_option("tasks", "the input store and the output folder"),
 ) -> None:
     """Refine 3D landmark tracks as the paper's supplementary material does ("Marker Refinement").
 
@@ -60,6 +82,11 @@ def filter(  # noqa: A001 - the subcommand's name
     context the three steps need (1 + max_gap + (w - 1) / 2 before, max_gap + (w - 1) / 2 after), so
     the result equals filtering the whole capture at once.
 
+    Parallel work. Consecutive chunks are grouped into tasks (`--task-frames`) that run on local
+    processes (`--workers`) or on a Dask cluster (`--scheduler`); each task writes its own chunks of
+    the output store, so on a cluster the output folder must be shared (the same path on every worker),
+    as the input is. The store is the same, bit for bit, whatever the number of workers.
+
     The output tracks store has the input's arrays with the refined points and a `changed` bit mask
     (T, L): 1 gap filled, 2 moved by the median, 4 removed by the consensus filter (OR-ed with the
     input's mask, when it has one). Interpolated and removed points have no reprojection error (NaN)
@@ -70,9 +97,11 @@ def filter(  # noqa: A001 - the subcommand's name
     import numpy as np
 
     from soma_cli.capture import tracks as tracks_core
-    from soma_cli.capture.filters import apply_chunked, markers_of_landmarks
+    from soma_cli.capture.filters import markers_of_landmarks
     from soma_cli.formats.manifest import default_output, emit, input_path
     from soma_cli.formats.store import create_store, open_store
+    from soma_cli.runtime.parallel import (absolute, chunk_tasks, close_output, open_output, run_tasks,
+                                           scheduler_address)
 
     source = input_path(tracks, "tracks", "tracks store")
     if window < 1 or window % 2 == 0:
@@ -103,53 +132,107 @@ def filter(  # noqa: A001 - the subcommand's name
         steps.append({"step": "gap_fill", "max_gap": max_gap})
     if median:
         steps.append({"step": "median", "window": window})
-    counts = {"removed_points": 0, "removed_marker_frames": 0, "filled_points": 0, "median_changed_points": 0}
-    has_changed = "changed" in store
-
-    def read(start: int, stop: int):
-        return store["points"][start:stop]
-
-    def refine(block):
-        return tracks_core.refine_tracks(block, settings, marker_of_landmark)
+    counts = dict.fromkeys(FILTER_COUNTS, 0)
 
     attrs = {key: value for key, value in store.attrs.items()
              if key not in ("soma_kind", "soma_version", "created_by", "inputs", "soma_complete",
                             "soma_fingerprint", "filter_log")}
     log_entries = list(store.attrs.get("filter_log") or [])
+    step = min(chunk_frames, n_frames) or 1
+    if task_frames is None:
+        task_frames = max(1, TASK_LANDMARK_FRAMES // max(n_landmarks, 1))
     with create_store(out, "tracks", force=force, inputs=[source], attrs=attrs) as writer:
-        chunks = (min(chunk_frames, n_frames) or 1, n_landmarks)
-        points_out = writer.create_array("points", (n_frames, n_landmarks, 3), chunks=chunks + (3,),
-                                         fill_value=np.nan)
-        error_out = writer.create_array("reproj_error", (n_frames, n_landmarks), chunks=chunks, fill_value=np.nan)
-        views_out = writer.create_array("n_views", (n_frames, n_landmarks), chunks=chunks, fill_value=0)
-        changed_out = writer.create_array("changed", (n_frames, n_landmarks), chunks=chunks, fill_value=0)
-        halo = tracks_core.refine_tracks_halo(settings)
+        chunks = (step, n_landmarks)
+        writer.create_array("points", (n_frames, n_landmarks, 3), chunks=chunks + (3,), fill_value=np.nan)
+        writer.create_array("reproj_error", (n_frames, n_landmarks), chunks=chunks, fill_value=np.nan)
+        writer.create_array("n_views", (n_frames, n_landmarks), chunks=chunks, fill_value=0)
+        writer.create_array("changed", (n_frames, n_landmarks), chunks=chunks, fill_value=0)
+        token = open_output(writer.partial)
+        tasks = [FilterTask(absolute(source), absolute(writer.partial), token, start, stop, step, settings,
+                            marker_of_landmark, "changed" in store)
+                 for start, stop in chunk_tasks(n_frames, step, task_frames)]
         with log.progress("filtering", total=n_frames, unit="frames") as advance:
-            for start, stop, (points, changed) in apply_chunked(refine, read, n_frames, chunk_frames, halo):
-                error = store["reproj_error"][start:stop]
-                views = store["n_views"][start:stop]
-                no_observation = ~np.all(np.isfinite(points), axis=2) | ((changed & tracks_core.CHANGED_GAP_FILLED) > 0)
-                points_out[start:stop] = points.astype(np.float32)
-                error_out[start:stop] = np.where(no_observation, np.nan, error)
-                views_out[start:stop] = np.where(no_observation, 0, views)
-                previous = store["changed"][start:stop] if has_changed else 0
-                changed_out[start:stop] = changed | previous
-                removed = (changed & tracks_core.CHANGED_CONSENSUS) > 0
-                counts["removed_points"] += int(np.count_nonzero(removed))
-                if consensus:
-                    counts["removed_marker_frames"] += int(np.count_nonzero(
-                        removed.reshape(removed.shape[0], -1, tracks_core.CORNERS_PER_MARKER).any(axis=2)))
-                counts["filled_points"] += int(np.count_nonzero(changed & tracks_core.CHANGED_GAP_FILLED))
-                counts["median_changed_points"] += int(np.count_nonzero(changed & tracks_core.CHANGED_MEDIAN))
-                advance(stop - start)
-        for step in steps:
-            step["changed_points"] = {"consensus": counts["removed_points"], "gap_fill": counts["filled_points"],
-                                      "median": counts["median_changed_points"]}[step["step"]]
+            for index, task_counts in run_tasks(filter_frames, tasks, workers=workers,
+                                                scheduler=scheduler_address(scheduler)):
+                for name in FILTER_COUNTS:
+                    counts[name] += task_counts[name]
+                advance(tasks[index].stop - tasks[index].start)
+        close_output(writer.partial)
+        for entry in steps:
+            entry["changed_points"] = {"consensus": counts["removed_points"], "gap_fill": counts["filled_points"],
+                                       "median": counts["median_changed_points"]}[entry["step"]]
         writer.attrs["filter_log"] = log_entries + [{"steps": steps}]
 
     log.info(f"{out}: {counts['removed_marker_frames']} marker-frames removed by consensus, "
              f"{counts['filled_points']} points gap-filled, {counts['median_changed_points']} moved by the median")
     emit("tracks", out, frames=n_frames, landmarks=n_landmarks, **counts)
+
+
+# --- one task: frames [start, stop) (runs in a worker process) ---------------------------------------
+
+FILTER_COUNTS = ("removed_points", "removed_marker_frames", "filled_points", "median_changed_points")
+
+
+@dataclass(frozen=True)
+class FilterTask:
+    """Refine frames [start, stop) of the tracks store at `source` into the store being written at `output`
+    (its partial path; by the run `token`), chunk by chunk (`chunk_frames`, the output's chunk length; start
+    is a multiple)."""
+
+    source: str
+    output: str
+    token: str
+    start: int
+    stop: int
+    chunk_frames: int
+    settings: object
+    marker_of_landmark: object
+    has_changed: bool
+
+
+def filter_frames(task: FilterTask) -> dict:
+    """Worker: refine and write one task's chunks -> {name: count} for FILTER_COUNTS.
+
+    Each chunk is read with the halo of `refine_tracks_halo` and trimmed back (as
+    soma_cli.capture.filters.apply_chunked does), so the chunks equal filtering the whole capture."""
+    import numpy as np
+
+    from soma_cli.capture import tracks as tracks_core
+    from soma_cli.capture.filters import apply_chunked
+    from soma_cli.formats.store import open_store
+    from soma_cli.runtime.parallel import output_array
+
+    store = open_store(task.source, "tracks")
+    n_frames = store["points"].shape[0]
+    halo = tracks_core.refine_tracks_halo(task.settings)
+    outputs = {name: output_array(task.output, name, task.token)
+               for name in ("points", "reproj_error", "n_views", "changed")}
+    counts = dict.fromkeys(FILTER_COUNTS, 0)
+
+    def read(start: int, stop: int):
+        return store["points"][start:stop]
+
+    def refine(block):
+        return tracks_core.refine_tracks(block, task.settings, task.marker_of_landmark)
+
+    for start, stop, (points, changed) in apply_chunked(refine, read, n_frames, task.chunk_frames, halo,
+                                                         frames=(task.start, task.stop)):
+        error = store["reproj_error"][start:stop]
+        views = store["n_views"][start:stop]
+        no_observation = ~np.all(np.isfinite(points), axis=2) | ((changed & tracks_core.CHANGED_GAP_FILLED) > 0)
+        outputs["points"][start:stop] = points.astype(np.float32)
+        outputs["reproj_error"][start:stop] = np.where(no_observation, np.nan, error)
+        outputs["n_views"][start:stop] = np.where(no_observation, 0, views)
+        previous = store["changed"][start:stop] if task.has_changed else 0
+        outputs["changed"][start:stop] = changed | previous
+        removed = (changed & tracks_core.CHANGED_CONSENSUS) > 0
+        counts["removed_points"] += int(np.count_nonzero(removed))
+        if task.settings.consensus:
+            counts["removed_marker_frames"] += int(np.count_nonzero(
+                removed.reshape(removed.shape[0], -1, tracks_core.CORNERS_PER_MARKER).any(axis=2)))
+        counts["filled_points"] += int(np.count_nonzero(changed & tracks_core.CHANGED_GAP_FILLED))
+        counts["median_changed_points"] += int(np.count_nonzero(changed & tracks_core.CHANGED_MEDIAN))
+    return counts
 
 
 def _default_output(source: Path, default_output) -> Path:

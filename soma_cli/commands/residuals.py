@@ -2,18 +2,31 @@
 
 The maths, the frame alignment and the resampling are in `soma_cli.body.residuals`; this module reads the
 stores and the BVH, checks that they belong together, and writes the residuals store one time chunk at a time.
+
+Parallel work: consecutive chunks are grouped into tasks (`residual_frames`, on local worker processes or
+Dask workers). A task gets the motion frames its chunks need from the parent (the BVH is read once),
+reads its frames of the tracks store, writes its chunks of the output store itself and returns only the
+|delta| histogram and the visible count: the chunks are distinct files, so tasks never write the same one,
+and the arrays do not travel back through the parent (or the scheduler). Each chunk is computed as a
+one-process run computes it, so the store is the same bit for bit whatever the number of workers.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
 import typer
 
+from soma_cli.commands.options import scheduler_option, workers_option
 from soma_cli.errors import InputError
 from soma_cli.runtime import log
+
+TASK_LANDMARK_FRAMES = 1 << 17
+"""Default work of one parallel task: landmark-frames (frames x landmarks), in whole chunks: about 0.35 s at
+the measured 340,000-380,000 landmark-frames/s of shot_residuals (480 to 4,000 landmarks, 31 joints)."""
 
 DEFAULT_BVH_UNITS = "cm"
 DEFAULT_SKELETON_TOLERANCE_M = 0.001
@@ -43,7 +56,14 @@ def residuals(
         None, "--shot", metavar="NAME", show_default=False,
         help="The shot's name in the store. Default: the tracks store's 'shot' attribute, else its file name up to "
              "the first dot."),
-    chunk_frames: int = typer.Option(256, "--chunk-frames", metavar="N", min=1, help="Frames per time chunk (memory)."),
+    chunk_frames: int = typer.Option(256, "--chunk-frames", metavar="N", min=1,
+                                     help="Frames per time chunk (memory, and the output's zarr chunk)."),
+    task_frames: Optional[int] = typer.Option(
+        None, "--task-frames", metavar="N", min=1, show_default=False,
+        help="Frames per parallel task, rounded up to whole chunks. Default: enough chunks for about "
+             f"{TASK_LANDMARK_FRAMES:,} landmark-frames (frames x landmarks)."),
+    workers: Optional[int] = workers_option("tasks"),
+    scheduler: Optional[str] = scheduler_option("tasks", "the tracks store and the output folder"),
     out: Optional[Path] = typer.Option(
         None, "--out", "-o", metavar="OUT.zarr", show_default=False,
         help="The residuals store to write. Default: the tracks store's name with .residuals.zarr "
@@ -70,13 +90,22 @@ def residuals(
     within --skeleton-tolerance (the root's on the axes it has position channels for excepted); posing uses
     the bind skeleton's OFFSETs. Prints one manifest line (kind "residuals") with the number of frames, the
     visible fraction and the median |delta| in millimetres.
+
+    Parallel work. The frames are written `--chunk-frames` at a time; consecutive chunks are grouped into
+    tasks (`--task-frames`) that run on local processes (`--workers`) or on a Dask cluster
+    (`--scheduler`). Each task writes its own chunks of the output store, so on a cluster the output
+    folder must be shared (the same path on every worker), as the tracks store is (the motion and the
+    template are read here and sent with the tasks). The store is the same, bit for bit, whatever the
+    number of workers.
     """
     import numpy as np
 
     from soma_cli.body import residuals as core
-    from soma_cli.formats.bvh import Motion, bvh_units_to_metres
+    from soma_cli.formats.bvh import bvh_units_to_metres
     from soma_cli.formats.manifest import default_output, emit, input_path
     from soma_cli.formats.store import create_store, open_store
+    from soma_cli.runtime.parallel import (absolute, chunk_tasks, close_output, open_output, run_tasks,
+                                           scheduler_address)
 
     source = input_path(tracks, "tracks", "tracks store")
     canonical_path = input_path(bind, "canonical", "canonical store")
@@ -125,35 +154,33 @@ def residuals(
              "canonical_digest": template_digest(canonical)}
     histogram = np.zeros(core.HISTOGRAM_BINS, dtype=np.int64)
     visible = 0
+    step = min(chunk_frames, n_frames)
+    if task_frames is None:
+        task_frames = max(1, TASK_LANDMARK_FRAMES // max(n_landmarks, 1))
     with create_store(out, "residuals", force=force, inputs=[source, canonical_path, motion], attrs=attrs) as writer:
-        step = min(chunk_frames, n_frames)
-        arrays = {
-            "pose6d": writer.create_array("pose6d", (n_frames, n_joints, 6), chunks=(step, n_joints, 6)),
-            "root_translation": writer.create_array("root_translation", (n_frames, 3), chunks=(step, 3)),
-            "features": writer.create_array("features", (n_frames, 9 * (n_joints - 1)),
-                                            chunks=(step, max(9 * (n_joints - 1), 1))),
-            "transforms": writer.create_array("transforms", (n_frames, n_joints, 4, 4), chunks=(step, n_joints, 4, 4)),
-            "delta": writer.create_array("delta", (n_frames, n_landmarks, 3), chunks=(step, n_landmarks, 3)),
-            "mask": writer.create_array("mask", (n_frames, n_landmarks), chunks=(step, n_landmarks), fill_value=False),
-        }
+        writer.create_array("pose6d", (n_frames, n_joints, 6), chunks=(step, n_joints, 6))
+        writer.create_array("root_translation", (n_frames, 3), chunks=(step, 3))
+        writer.create_array("features", (n_frames, 9 * (n_joints - 1)), chunks=(step, max(9 * (n_joints - 1), 1)))
+        writer.create_array("transforms", (n_frames, n_joints, 4, 4), chunks=(step, n_joints, 4, 4))
+        writer.create_array("delta", (n_frames, n_landmarks, 3), chunks=(step, n_landmarks, 3))
+        writer.create_array("mask", (n_frames, n_landmarks), chunks=(step, n_landmarks), fill_value=False)
+        bind = BindPose(parents, bind_world, rest_rotations, p_bind, marker_weights, bind_offsets, root_axes)
+        token = open_output(writer.partial)
+        tasks = []
+        for start, stop in chunk_tasks(n_frames, step, task_frames):
+            positions = alignment.motion_positions[start:stop]
+            first = int(math.floor(positions[0]))
+            last = min(int(math.ceil(positions[-1])) + 1, shot_motion.n_frames)
+            tasks.append(ResidualTask(absolute(source), absolute(writer.partial), token, start, stop, step,
+                                      alignment.track_start, skeleton, shot_motion.frame_time, first,
+                                      shot_motion.values[first:last], positions, bind))
         with log.progress("residuals", total=n_frames, unit="frames") as advance:
-            for start in range(0, n_frames, step):
-                stop = min(start + step, n_frames)
-                positions = alignment.motion_positions[start:stop]
-                first = int(math.floor(positions[0]))
-                last = min(int(math.ceil(positions[-1])) + 1, shot_motion.n_frames)
-                window = Motion(skeleton, shot_motion.frame_time, shot_motion.values[first:last])
-                rotations, translations = core.sample_motion(window.local_rotations(), window.local_translations(),
-                                                             positions - first)
-                translations = core.bind_local_translations(translations, skeleton.offsets, bind_offsets, root_axes)
-                observed = track_store["points"][alignment.track_start + start:alignment.track_start + stop]
-                chunk = core.shot_residuals(observed, rotations, translations, parents, bind_world, rest_rotations,
-                                            p_bind, marker_weights)
-                for name, array in arrays.items():
-                    array[start:stop] = getattr(chunk, name).astype(array.dtype)
-                histogram += core.residual_histogram(chunk.delta, chunk.mask)
-                visible += int(chunk.mask.sum())
-                advance(stop - start)
+            for index, (bins, counts, task_visible) in run_tasks(residual_frames, tasks, workers=workers,
+                                                                 scheduler=scheduler_address(scheduler)):
+                histogram[bins] += counts
+                visible += task_visible
+                advance(tasks[index].stop - tasks[index].start)
+        close_output(writer.partial)
         visible_fraction = visible / float(n_frames * n_landmarks) if n_landmarks else 0.0
         median_mm = core.histogram_median(histogram)
         writer.attrs.update({"visible_fraction": visible_fraction,
@@ -164,6 +191,85 @@ def residuals(
          track_frames=[alignment.track_start, alignment.track_stop], resampled=bool(alignment.resampled),
          visible_fraction=round(visible_fraction, 6),
          median_delta_mm=None if math.isnan(median_mm) else round(median_mm, 3))
+
+
+# --- one task: frames [start, stop) of the residuals store (runs in a worker process) ------------------
+
+
+@dataclass(frozen=True)
+class BindPose:
+    """The canonical template's arrays a task needs (float64; see shot_residuals and bind_local_translations)."""
+
+    parents: object
+    bind_world: object
+    rest_rotations: object
+    p_bind: object
+    marker_weights: object
+    bind_offsets: object
+    root_axes: list
+
+
+@dataclass(frozen=True)
+class ResidualTask:
+    """Residual frames [start, stop), chunk by chunk (`chunk_frames`, the output's chunk length; start is a
+    multiple), from track frames track_start + start.. of the tracks store at `source`, into the store being
+    written at `output` (its partial path; by the run `token`). motion_values: the BVH frames first.. the task's positions
+    (motion frame positions of its residual frames, `align_frames`) reach."""
+
+    source: str
+    output: str
+    token: str
+    start: int
+    stop: int
+    chunk_frames: int
+    track_start: int
+    skeleton: object
+    frame_time: float
+    first: int
+    motion_values: object
+    positions: object
+    bind: BindPose
+
+
+RESIDUAL_ARRAYS = ("pose6d", "root_translation", "features", "transforms", "delta", "mask")
+
+
+def residual_frames(task: ResidualTask):
+    """Worker: compute and write one task's chunks -> (histogram bins, their counts, visible count): the
+    non-empty bins of its `residual_histogram` and the number of visible (landmark, frame) pairs."""
+    import numpy as np
+
+    from soma_cli.body import residuals as core
+    from soma_cli.formats.bvh import Motion
+    from soma_cli.formats.store import open_store
+    from soma_cli.runtime.parallel import output_array
+
+    track_store = open_store(task.source, "tracks")
+    arrays = {name: output_array(task.output, name, task.token) for name in RESIDUAL_ARRAYS}
+    bind = task.bind
+    histogram = np.zeros(core.HISTOGRAM_BINS, dtype=np.int64)
+    visible = 0
+    for start in range(task.start, task.stop, task.chunk_frames):
+        stop = min(start + task.chunk_frames, task.stop)
+        positions = task.positions[start - task.start:stop - task.start]
+        # the chunk's window of motion frames, as a one-process run cuts it (the task's values end where the
+        # last chunk's window ends: at the BVH's last frame or before)
+        first = int(math.floor(positions[0]))
+        last = min(int(math.ceil(positions[-1])) + 1, task.first + len(task.motion_values))
+        window = Motion(task.skeleton, task.frame_time, task.motion_values[first - task.first:last - task.first])
+        rotations, translations = core.sample_motion(window.local_rotations(), window.local_translations(),
+                                                     positions - first)
+        translations = core.bind_local_translations(translations, task.skeleton.offsets, bind.bind_offsets,
+                                                    bind.root_axes)
+        observed = track_store["points"][task.track_start + start:task.track_start + stop]
+        chunk = core.shot_residuals(observed, rotations, translations, bind.parents, bind.bind_world,
+                                    bind.rest_rotations, bind.p_bind, bind.marker_weights)
+        for name, array in arrays.items():
+            array[start:stop] = getattr(chunk, name).astype(array.dtype)
+        histogram += core.residual_histogram(chunk.delta, chunk.mask)
+        visible += int(chunk.mask.sum())
+    bins = np.flatnonzero(histogram)
+    return bins, histogram[bins], visible
 
 
 def template_digest(canonical_store) -> str:

@@ -18,6 +18,16 @@ take >= 100 ms (for detection: frame ranges, not single frames).
 
 `default_workers(n_tasks)` is the number of worker processes when none is given: the CPUs this
 process may use (os.sched_getaffinity), at most the number of tasks.
+
+Results. A task either returns its result to the parent, which writes it (detect, triangulate, eval), or
+writes its own part of the output store and returns only small summaries (filter, residuals):
+`chunk_tasks` cuts the time axis into ranges of whole zarr chunks, so no two tasks write one chunk, and
+`output_array` opens an array of the partial store (soma_cli.formats.store) for writing, only while the run
+that started the task (`open_output`) writes that store. Writing in the
+worker keeps the chunk data off the scheduler and out of the parent's memory; it needs the output folder
+at the same path on every worker (a shared file system), as the inputs are. A task that Dask reruns
+(its worker died) writes the same chunks again with the same values.
+Paths in tasks are absolute (`absolute`): a cluster's workers run in folders of their own.
 """
 
 from __future__ import annotations
@@ -50,12 +60,70 @@ def default_workers(n_tasks: int | None = None) -> int:
     return count
 
 
+def absolute(path) -> str:
+    """The path as an absolute string, for a task that may run in another working folder (a Dask worker)."""
+    return os.path.abspath(os.fspath(path))
+
+
+def chunk_tasks(n_frames: int, chunk_frames: int, task_frames: int) -> list[tuple[int, int]]:
+    """Frame ranges [start, stop) covering [0, n_frames), each of whole chunks of chunk_frames frames (the last
+    may be shorter): task_frames rounded up to a multiple of chunk_frames per task, >= 1 chunk."""
+    if chunk_frames < 1 or task_frames < 1:
+        raise ValueError(f"chunk_frames and task_frames must be >= 1, got {chunk_frames}, {task_frames}")
+    step = -(-int(task_frames) // int(chunk_frames)) * int(chunk_frames)
+    return [(start, min(start + step, n_frames)) for start in range(0, n_frames, step)]
+
+
+_RUN_FILE = ".soma-run"  # in a partial store while tasks write into it: the run that may (not a zarr key)
+
+
+def open_output(store_path) -> str:
+    """Mark the partial store at `store_path` as written by tasks of this run -> the run's token, for the
+    tasks (`output_array`). A task of an earlier run of the same output that still runs (its command was
+    killed, or failed, while a worker had it) then finds another token and writes nothing into this run's
+    store, which has the same partial path. `close_output` removes the mark before the store is committed."""
+    import uuid
+
+    token = uuid.uuid4().hex
+    with open(os.path.join(store_path, _RUN_FILE), "w") as stream:
+        stream.write(token)
+    return token
+
+
+def close_output(store_path) -> None:
+    os.unlink(os.path.join(store_path, _RUN_FILE))
+
+
+def output_array(store_path: str, name: str, token: str):
+    """Array `name` of the store being written at `store_path` (its partial path) by the run `token`
+    (`open_output`), opened for writing by a task. The parent created it; a store removed meanwhile (the run
+    failed), or one of another run, raises FileNotFoundError instead of receiving this task's chunks."""
+    import zarr
+
+    try:
+        with open(os.path.join(store_path, _RUN_FILE)) as stream:
+            current = stream.read()
+    except FileNotFoundError:
+        current = None
+    if current != token or not os.path.isfile(os.path.join(store_path, name, "zarr.json")):
+        raise FileNotFoundError(f"{store_path}: the store this task writes into is gone (its run ended)")
+    return zarr.open_array(zarr.storage.LocalStore(store_path), path=name, mode="r+")
+
+
 def scheduler_address(option: str | None) -> str | None:
     """The Dask scheduler to use: the option, else DASK_SCHEDULER_ADDRESS, else None (local)."""
     if option:
         return option
     value = os.environ.get(SCHEDULER_ENV, "").strip()
     return value or None
+
+
+def runs_here(n_tasks: int, workers: int | None, scheduler: str | None) -> bool:
+    """Whether run_tasks with these arguments calls the function in this process (no pool, no cluster)."""
+    if scheduler or n_tasks == 0:
+        return not scheduler
+    count = default_workers(n_tasks) if workers is None else int(workers)
+    return min(count, n_tasks) <= 1
 
 
 def limit_threads() -> None:
