@@ -85,7 +85,18 @@ def test_truth_store_numbers(tiny_subject):
     print(f"peak true skin displacement {peak:.1f} mm")
     assert 3 < peak < 60
     marker_muscle = truth.read("marker_muscle")
-    assert (marker_muscle >= 0).mean() > 0.2
+    # a marker's muscle needs 3 of its 4 corners over it (18% of the tiny subject's markers; 27% of corners)
+    assert (marker_muscle >= 0).mean() > 0.15
+    # per corner: the muscle whose top patch (muscle-layer faces) holds the corner's face; per marker: the
+    # muscle under at least 3 of its 4 corners
+    corner_muscle = truth.read("corner_muscle")
+    assert corner_muscle.shape == (L,) and corner_muscle.min() >= -1
+    assert corner_muscle.max() < len(truth.attrs["muscle_names"])
+    assert (corner_muscle >= 0).mean() > 0.2
+    per_marker = corner_muscle.reshape(-1, 4)
+    majority = np.array([np.bincount(row[row >= 0]).argmax() if (row >= 0).sum() >= 3
+                         and np.bincount(row[row >= 0]).max() >= 3 else -1 for row in per_marker])
+    np.testing.assert_array_equal(marker_muscle, majority)
 
 
 def test_rendered_markers_are_detectable(tiny_subject):

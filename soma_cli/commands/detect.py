@@ -8,6 +8,7 @@ from typing import List, Optional
 
 import typer
 
+from soma_cli.commands.options import scheduler_option, workers_option
 from soma_cli.errors import InputError
 from soma_cli.runtime import log
 
@@ -75,14 +76,8 @@ def detect(
         False, "--openpose",
         help="The inputs are OpenPose/Pose2Sim keypoint JSON folders (cam01_json/cam01.0000.json ...): "
              "import them instead of detecting markers."),
-    workers: Optional[int] = typer.Option(
-        None, "--workers", metavar="N", min=1, show_default=False,
-        help="Local worker processes. Default: the number of CPUs this process may use, at most the "
-             "number of tasks. 1 runs in this process."),
-    scheduler: Optional[str] = typer.Option(
-        None, "--scheduler", metavar="ADDRESS", envvar="DASK_SCHEDULER_ADDRESS", show_default=False,
-        help="Run the tasks on this Dask cluster (tcp://HOST:PORT) instead of local processes; its "
-             "workers need soma installed and the inputs at the same paths."),
+    workers: Optional[int] = workers_option("tasks"),
+    scheduler: Optional[str] = scheduler_option("tasks", "the input videos or image folders"),
     task_frames: int = typer.Option(
         DEFAULT_TASK_FRAMES, "--task-frames", metavar="N", min=1,
         help="Frames per task: the unit of parallel work and of --resume."),
@@ -411,8 +406,9 @@ def _detect_videos(camera_inputs, rig_cameras, full_rig, calibration, out, *, fo
     from soma_cli.formats.manifest import emit
     from soma_cli.formats.store import create_store
     from soma_cli.formats.video import check_same_first_frame, open_video
-    from soma_cli.runtime.parallel import run_tasks
+    from soma_cli.runtime.parallel import absolute, run_tasks, scheduler_address
 
+    scheduler = scheduler_address(scheduler)
     suit = None
     if suit_path is not None:
         from soma_cli.formats.suit import load_suit
@@ -449,7 +445,7 @@ def _detect_videos(camera_inputs, rig_cameras, full_rig, calibration, out, *, fo
     tasks = []
     for camera_index, (source, (name, path)) in enumerate(zip(sources, camera_inputs)):
         for start in range(0, source.frame_count, task_frames):
-            tasks.append({"camera": camera_index, "path": str(path), "start": start,
+            tasks.append({"camera": camera_index, "path": absolute(path), "start": start,
                           "stop": min(start + task_frames, source.frame_count), "settings": settings})
     suit_record = None if suit is None else _suit_record(suit)
     fingerprint_source = {

@@ -28,6 +28,12 @@ def synth(
     preview: bool = typer.Option(False, "--preview", help="Also write preview.png, a contact sheet of every camera."),
     duration: Optional[float] = typer.Option(None, "--duration", min=0.5,
                                              help="Seconds per shot (default: the preset's: 5 s tiny, 6.5 s demo and studio)."),
+    minutes: Optional[float] = typer.Option(
+        None, "--minutes", min=0.0, metavar="M",
+        help="Instead of the preset's shots, one recording-sized shot `recording` of M minutes at 25 Hz (at least "
+             "6.5 s): the protocol's exercises over and over, 30-60 s each with new seeds, joined by glides back "
+             "to the start mark; implies --no-render. Everything is written in time chunks, so memory does not "
+             "grow with M (scale tests: `--preset studio --no-render --minutes 45` is a SKIM-sized capture)."),
     force: bool = typer.Option(False, "--force", help="Replace OUT if it exists."),
 ) -> None:
     """Build a complete synthetic subject in the folder OUT: the MakeHuman body (CC0) rigged with a
@@ -40,6 +46,22 @@ def synth(
     camera per shot, MJPG AVI) and the truth store truth/truth.zarr (true landmarks, per-camera visibility
     and 2D corners, true canonical residuals and displacements, marker -> muscle assignment).
 
+    With --no-render each shot gets shots/NAME/detections.zarr instead of videos, the detections soma detect
+    would find, made from the truth (soma triangulate reads it): a marker is a candidate in a camera when
+    its four corners are visible (in the image, in front, not occluded: ray cast on the posed skin); it is
+    detected when its projected black side is at least what ArUco needs at its view angle (16 px up to 30
+    deg, 20 px at 45 deg, 32 px at 60 deg, none beyond), and then missed at random 3% of the time; its
+    corners are the true distorted pixels plus Gaussian noise of 0.15 px per coordinate (quality 1 / (1 +
+    (e / 0.25 px)^2) of the noise e), and 1.5% of the detections report a wrong id, uniformly drawn from
+    the dictionary's other ids (DICT_4X4_1000 corrects no bit errors); no gap filling.
+
+    --minutes M makes one such shot of M minutes (shots/recording/), for scale tests. Its motion.bvh and
+    truth are continuous; subject.json lists its exercise segments ("segments"); the truth store leaves out
+    the per-camera 2D arrays (corners2d, marker_side_px, marker_angle_deg: the detections store stands for
+    them), and its soft tissue has the bulging muscles and squeezed fat but not the dual-quaternion flesh
+    correctives (their per-frame safety check would make a long recording take hours). Time chunks of 64
+    frames (4 for the studio's 120 cameras) bound the memory.
+
     The folder layout is described in soma-formats(5), "Subject folder". The pipeline never reads truth/;
     soma eval does, to score against it.
     """
@@ -51,6 +73,16 @@ def synth(
     if preset not in table:
         raise InputError(f"unknown preset {preset!r}; choose one of {', '.join(table)}")
     chosen = table[preset]
+    if minutes is not None and duration is not None:
+        raise InputError("--minutes and --duration both set the length: give one of them")
+    if minutes is not None:
+        import math
+
+        from soma_cli.synth.motions import recording_plan
+
+        if not math.isfinite(minutes):
+            raise InputError(f"--minutes {minutes}: give a number of minutes, e.g. 2")
+        recording_plan(minutes * 60.0, seed=seed)  # refuses a recording too short, before any work
     if duration is not None:
         from dataclasses import replace
 
@@ -66,7 +98,8 @@ def synth(
     started = time.perf_counter()
     try:
         meta = build_subject(partial, chosen, seed=seed, workers=workers or default_workers(),
-                             render=False if no_render else None, preview=preview)
+                             render=False if no_render or minutes is not None else None, preview=preview,
+                             minutes=minutes)
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise

@@ -9,6 +9,7 @@ from typing import Optional
 
 import typer
 
+from soma_cli.commands.options import scheduler_option, workers_option
 from soma_cli.errors import InputError
 from soma_cli.runtime import log
 
@@ -57,14 +58,8 @@ def triangulate(
              "Views of unknown quality are used.", show_default=False),
     chunk_frames: int = typer.Option(
         64, "--chunk-frames", metavar="N", help="Frames per time chunk (memory and parallel work unit)."),
-    workers: Optional[int] = typer.Option(
-        None, "--workers", "-j", metavar="N",
-        help="Local worker processes, one time chunk each at a time. Default: the number of CPUs this process "
-             "may use, at most the number of chunks.", show_default=False),
-    scheduler: Optional[str] = typer.Option(
-        None, "--scheduler", metavar="ADDRESS",
-        help="Run the chunks on this Dask scheduler (e.g. tcp://10.0.0.5:8786) instead of local processes; "
-             "default: $DASK_SCHEDULER_ADDRESS when set.", show_default=False),
+    workers: Optional[int] = workers_option("time chunks"),
+    scheduler: Optional[str] = scheduler_option("time chunks", "the detections store"),
 ) -> None:
     """Triangulate every camera's 2D marker detections into 3D landmark tracks.
 
@@ -136,7 +131,7 @@ def triangulate(
     from soma_cli.capture import tracks as tracks_core
     from soma_cli.formats.manifest import default_output, emit, input_path
     from soma_cli.formats.store import create_store, open_store
-    from soma_cli.runtime.parallel import run_tasks, scheduler_address
+    from soma_cli.runtime.parallel import absolute, run_tasks, scheduler_address
 
     source = input_path(detections, "detections", "detections store")
     _check_options(gate, min_views, refine_iterations, min_score, chunk_frames)
@@ -170,7 +165,7 @@ def triangulate(
     reconstructed = 0
     store_attrs = {"fps": attrs.get("fps"), "n_markers": n_markers, "landmarks": n_landmarks,
                    "cameras": [c.name for c in rig.cameras], "triangulation": parameters}
-    tasks = [ChunkTask(str(source), start, min(n_frames, start + chunk_frames),
+    tasks = [ChunkTask(absolute(source), start, min(n_frames, start + chunk_frames),
                        offsets[:, start:min(n_frames, start + chunk_frames) + 1], rig, n_landmarks, settings, suit)
              for start in range(0, n_frames, chunk_frames)]
     with create_store(out, "tracks", force=force, inputs=inputs, attrs=store_attrs) as writer:

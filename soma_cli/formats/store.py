@@ -197,7 +197,11 @@ SCHEMAS: dict[str, StoreSchema] = {
             "corner_face": _a("int32", ["L"], "skin face of each true corner"),
             "corner_bary": _a("float32", ["L", 3], "barycentric coordinates of each true corner"),
             "straddles_seam": _a("bool", ["M"], "the marker's printed square crosses a UV seam"),
-            "marker_muscle": _a("int32", ["M"], "individual muscle under each marker; -1 = none"),
+            "corner_muscle": _a("int32", ["L"], "individual muscle under each true corner (index into attrs."
+                                "muscle_names; -1 = none): the muscle whose top (its patch of muscle-layer "
+                                "faces) holds the corner's skin face, the layers sharing one topology", False),
+            "marker_muscle": _a("int32", ["M"], "individual muscle under each marker: the one under at least 3 "
+                                "of its 4 corners (corner_muscle); -1 = none"),
             "load": _a("float32", ["S"], "per-shot load factor (light vs heavy round)"),
         },
         {"shots": "shot names in order", "fps": "frame rate (Hz)", "cameras": "camera names",

@@ -1368,3 +1368,126 @@ def mocap_pose_error(local_rotations, root_translation, *, seed: int, fps: float
     error = _scaled(noise, np.radians(noise_deg)) + _scaled(bias, np.radians(bias_deg))
     corrupted = rotations @ axis_angle_to_matrix(error)
     return corrupted, translation + _scaled(shift, translation_noise_m)[:, 0]
+
+
+# ----------------------------------------------------------------------------------- recording-sized shots
+
+RECORDING_SEGMENT_S = (30.0, 60.0)
+"""Length range (seconds) of one exercise segment of a recording (`recording_plan`)."""
+
+RETURN_SPEED_M_S = 0.8
+"""Mean speed of the glide back to the start mark after a segment that ends elsewhere (walking); the glide
+is at least 1 s long (to turn the body back) and at most half its segment."""
+
+
+@dataclass(frozen=True)
+class RecordingSegment:
+    """One exercise of a recording: a PROTOCOL shot performed for n_frames frames with its own seed."""
+
+    shot: Shot
+    n_frames: int
+    seed: int
+
+
+@dataclass(frozen=True)
+class RecordingPiece:
+    """A stretch of a recording's motion: an exercise segment, or the glide between two segments
+    (shot None). local_rotations (n, J, 3, 3), root_translation (n, 3), the true motion; seen_rotations,
+    seen_translation, the same with the mocap error; load: the shot's load name ("bodyweight" for glides)."""
+
+    shot: Shot | None
+    local_rotations: np.ndarray
+    root_translation: np.ndarray
+    seen_rotations: np.ndarray
+    seen_translation: np.ndarray
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.local_rotations.shape[0])
+
+    @property
+    def load(self) -> str:
+        return "bodyweight" if self.shot is None else self.shot.load
+
+
+def recording_plan(duration_s: float, *, seed: int, fps: float = FPS) -> list[RecordingSegment]:
+    """The protocol performed over and over to fill a recording of `duration_s` seconds: segments of
+    PROTOCOL's shots in recording order (wrapping around), each RECORDING_SEGMENT_S long (drawn from the
+    seed) with its own motion seed, so every lap of the protocol differs in tempo, repetition count, depth and
+    asymmetry. The last segment takes what is left (a remainder shorter than MIN_DURATION_S goes to the one
+    before). Glides between segments (`recording_motion`) count towards the duration: the frames of the
+    whole recording are round(duration_s * fps), exactly."""
+    total = int(round(float(duration_s) * fps))
+    shortest = int(np.ceil(MIN_DURATION_S * fps))
+    if total < shortest:
+        raise InputError(f"a recording of {duration_s:g} s is too short: it needs at least {MIN_DURATION_S} s "
+                         f"({MIN_DURATION_S / 60:.3f} minutes), one repetition of the slowest exercise")
+    rng = np.random.default_rng([int(seed), 4243])
+    lo, hi = (int(round(s * fps)) for s in RECORDING_SEGMENT_S)
+    lengths: list[int] = []
+    left = total
+    while left > 0:
+        n = int(rng.integers(lo, hi + 1))
+        if left - n < shortest:
+            n = left
+        lengths.append(n)
+        left -= n
+    return [RecordingSegment(PROTOCOL[k % len(PROTOCOL)], n, int(seed) * 100_003 + k) for k, n in enumerate(lengths)]
+
+
+def _glide(last_rotations, last_root, next_rotations, next_root, n: int):
+    """n frames from one pose to another (both excluded): slerp of every joint and a smootherstep of the root
+    position, the way back to the start mark (feet slide: this is a scale fixture's join, not an exercise)."""
+    from soma_cli.body.rotations import slerp
+
+    w = _smootherstep(np.arange(1, n + 1) / (n + 1))
+    rotations = slerp(np.broadcast_to(last_rotations, (n,) + last_rotations.shape),
+                      np.broadcast_to(next_rotations, (n,) + next_rotations.shape), w[:, None])
+    root = last_root[None] + w[:, None] * (next_root - last_root)[None]
+    return rotations, root
+
+
+def recording_motion(skeleton, plan: list[RecordingSegment], *, fps: float = FPS, error_seed: int = 0):
+    """The motion of a recording, one piece at a time (bounded memory: two segments are held at a time):
+    yields RecordingPiece per segment of `plan` and, where a segment ends away from where the next one
+    starts (walking ends somewhere on its circle), a glide back of distance / RETURN_SPEED_M_S seconds (1 s
+    at least, half the segment at most) taken from the segment (made that much shorter, so it still ends at
+    rest), so the recording is continuous and has exactly sum(n_frames) frames. Each piece gets its own mocap error (`mocap_pose_error`, seeded
+    per piece): the error restarts at piece boundaries, a step of a fraction of a degree."""
+
+    def motion_of(segment):
+        return make_motion(segment.shot.exercise, skeleton, duration_s=segment.n_frames / fps, fps=fps,
+                           seed=segment.seed)
+
+    following = motion_of(plan[0]) if plan else None
+    for k, segment in enumerate(plan):
+        motion, following = following, (motion_of(plan[k + 1]) if k + 1 < len(plan) else None)
+        rotations, root = motion.local_rotations, motion.root_translation
+        n, glide = segment.n_frames, 0
+        if following is not None:
+            next_rot, next_root = following.local_rotations[0], following.root_translation[0]
+
+            def needed(rotations, root):  # glide frames from this end to the next start (0: none needed)
+                distance = float(np.linalg.norm(root[-1] - next_root))
+                cosine = (np.trace(np.swapaxes(rotations[-1], -1, -2) @ next_rot, axis1=-2, axis2=-1) - 1) / 2
+                turn = float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))).max())
+                if distance <= 0.005 and turn <= 0.5:
+                    return 0
+                return min(max(int(round(fps)), int(np.ceil(distance / RETURN_SPEED_M_S * fps))), n // 2)
+
+            want = needed(rotations, root)
+            for _ in range(8):  # the exercise again, shorter by the glide, so it still ends at rest before
+                if want <= glide:  # gliding; a shorter walk ends elsewhere on its circle: until the glide fits
+                    break
+                glide = want
+                shorter = make_motion(segment.shot.exercise, skeleton, duration_s=(n - glide) / fps, fps=fps,
+                                      seed=segment.seed)
+                rotations, root = shorter.local_rotations, shorter.root_translation
+                want = needed(rotations, root)
+        pieces = [(segment.shot, rotations, root)]
+        if glide:
+            pieces.append((None,) + _glide(rotations[-1], root[-1], next_rot, next_root, glide))
+        for j, (shot, rot, translation) in enumerate(pieces):
+            seen_rot, seen_root = mocap_pose_error(rot, translation, seed=int(error_seed) * 7 + 2 * segment.seed + j,
+                                                   fps=fps)
+            yield RecordingPiece(shot, rot, translation, seen_rot, seen_root)

@@ -23,6 +23,11 @@ render) and writes the subject folder described in soma-formats(5) ("Subject fol
    --no-render each shot gets a detections store made from the truth instead (synth.detection_model),
    shots/NAME/detections.zarr, which soma triangulate reads like the output of soma detect.
 9. Truth store and subject.json.
+
+With `minutes` (soma synth --minutes) steps 4-9 make one recording-sized shot instead (`write_recording`):
+the protocol performed over and over (synth.motions.recording_plan), processed in time chunks of
+`recording_chunk_frames` frames (`pose_truth` on each chunk, then the chunk's slices of the truth store and
+its detections), so memory does not grow with the recording's length.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from soma_cli.errors import InputError
 from soma_cli.runtime import log
 
 
@@ -81,6 +87,26 @@ EXCLUDED_JOINTS = ("Head", "Neck1", "LeftHand", "LeftFingerBase", "LeftHandIndex
 
 VISIBILITY_TOLERANCE_M = 0.001
 
+BACK_FACING_COSINE = -0.3
+"""A landmark whose skin face turns away from a camera by more than this (cosine of the normal with the ray
+to the camera) is behind the closed skin: not ray cast (the cast would hit the skin in front of it)."""
+
+LOAD_FACTORS = {"bodyweight": 0.6, "light": 0.8, "heavy": 1.2}
+"""Tissue load factor of each load name of the protocol (1 = the tissue model's calibration)."""
+
+RECORDING_SHOT = "recording"
+"""Name of the one shot of `soma synth --minutes`."""
+
+RECORDING_FLESH = False
+"""Whether a --minutes recording's truth has synth.tissue's step 4, the dual-quaternion flesh correctives. Off:
+their per-frame prism safety check costs ~0.25 s a frame on the tiny body (measured; hours for a 45-minute
+recording), and a scale fixture needs the data's size, not that part of its shape. The bulging muscles and
+squeezed fat (steps 2-3) are there."""
+
+CHUNK_BUDGET = 8_000_000
+"""Frames x cameras x landmarks per time chunk of a recording: ~64 frames for the tiny and demo presets,
+4 for the studio's 120 cameras x 9,240 landmarks (its per-chunk 2D corners are then ~70 MB of float64)."""
+
 
 @dataclass
 class Subject:
@@ -108,25 +134,43 @@ def landmark_points(vertices: np.ndarray, faces: np.ndarray, corner_face: np.nda
     return np.einsum("...lkd,lk->...ld", tri, bary)
 
 
-def landmark_visibility(posed_skin: np.ndarray, faces: np.ndarray, points: np.ndarray, rig) -> np.ndarray:
-    """(N,3) posed skin, (L,3) landmarks on it, a CameraRig -> (C, L) bool visible (module docstring, step 7)."""
+def landmark_visibility(posed_skin: np.ndarray, faces: np.ndarray, points: np.ndarray, rig,
+                        point_faces: np.ndarray | None = None) -> np.ndarray:
+    """(N,3) posed skin, (L,3) landmarks on it, a CameraRig -> (C, L) bool visible (module docstring, step 7).
+
+    point_faces: (L,) the skin face each landmark lies on; then only landmarks inside the image and not
+    turned away from the camera (BACK_FACING_COSINE) are ray cast, which gives the same answer for a closed
+    skin at a fraction of the rays (a zoomed studio camera sees a small part of the body)."""
     from soma_cli.capture.camera_model import camera_centres, project
     from soma_cli.runtime.imports import import_open3d
 
-    o3d = import_open3d()
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(posed_skin.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
     centres = camera_centres(rig.R, rig.t)                   # (C, 3)
     C, L = len(centres), len(points)
-    direction = points[None, :, :] - centres[:, None, :]
-    distance = np.linalg.norm(direction, axis=-1)
-    rays = np.concatenate([np.broadcast_to(centres[:, None, :], (C, L, 3)), direction / distance[..., None]], axis=-1)
-    hit = scene.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6).astype(np.float32)))["t_hit"].numpy().reshape(C, L)
-    unoccluded = hit >= distance - VISIBILITY_TOLERANCE_M
     pixels = project(points, rig.K, rig.dist, rig.R, rig.t)  # (C, L, 2), NaN behind
     sizes = rig.sizes[:, None, :]
     inside = np.isfinite(pixels).all(-1) & (pixels >= -0.5).all(-1) & (pixels <= sizes - 0.5).all(-1)
-    return unoccluded & inside & np.isfinite(points).all(-1)[None, :]
+    inside &= np.isfinite(points).all(-1)[None, :]
+    direction = points[None, :, :] - centres[:, None, :]
+    distance = np.linalg.norm(direction, axis=-1)
+    candidate = inside
+    if point_faces is not None:
+        tri = posed_skin[faces[point_faces]]                 # (L, 3, 3)
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+        facing = -np.einsum("cld,ld->cl", direction, normal) / np.maximum(distance, 1e-12)
+        candidate = inside & (facing > BACK_FACING_COSINE)
+    cast = np.nonzero(candidate)
+    visible = np.zeros((C, L), dtype=bool)
+    if len(cast[0]) == 0:
+        return visible
+    o3d = import_open3d()
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(posed_skin.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    d = distance[cast]
+    rays = np.concatenate([centres[cast[0]], direction[cast] / d[:, None]], axis=-1)
+    hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+    visible[cast] = hit >= d - VISIBILITY_TOLERANCE_M
+    return visible
 
 
 def marker_view_geometry(landmarks: np.ndarray, rig) -> tuple[np.ndarray, np.ndarray]:
@@ -173,10 +217,12 @@ def _render_shot_camera(task) -> tuple[str, int]:
 
 
 def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1, render: bool | None = None,
-                  preview: bool = False) -> dict:
-    """Make the subject folder `out` (which must not exist yet or be empty). Returns a summary dict."""
-    from soma_cli.body.kinematics import forward_kinematics
-    from soma_cli.body.lbs import linear_blend_skinning, relative_transforms
+                  preview: bool = False, minutes: float | None = None) -> dict:
+    """Make the subject folder `out` (which must not exist yet or be empty). Returns a summary dict.
+
+    minutes: instead of the preset's shots, one recording-sized shot "recording" of that many minutes (the
+    protocol performed over and over, synth.motions.recording_plan), never rendered, its truth and
+    detections written in time chunks (`write_recording`)."""
     from soma_cli.body.rotations import matrix_to_rot6d
     from soma_cli.formats import bvh as bvh_format
     from soma_cli.formats.cameras import save_cameras
@@ -195,6 +241,11 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
     import cv2
 
     render = preset.render if render is None else render
+    if minutes is not None:
+        render = False
+        if preview:
+            raise InputError("--preview shows the shots' middle frames; a --minutes recording has none: drop "
+                             "--preview")
     out = Path(out)
     for sub in ("layers/individual_muscles", "suit", "shots", "truth/motions"):
         (out / sub).mkdir(parents=True, exist_ok=True)
@@ -244,35 +295,29 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
 
     # 4-7. motions, tissue, posing, visibility
     protocol = {s.name: s for s in PROTOCOL}
-    loads = {"bodyweight": 0.6, "light": 0.8, "heavy": 1.2}
-    marker_muscle = _marker_muscles(body, layers, muscles, corner_face, corner_bary, faces)
+    loads = LOAD_FACTORS
+    corner_muscle, marker_muscle = _marker_muscles(muscles, corner_face, len(faces))
     shots_meta, arrays = [], {k: [] for k in ("landmarks", "residuals", "visible", "corners2d", "side", "angle",
                                                "pose6d", "root", "d_musc", "d_skin", "d_muscles")}
     render_tasks = []
+    if minutes is not None:
+        shots_meta = write_recording(out, minutes, body=body, tissue=tissue, faces=faces, corner_face=corner_face,
+                                     corner_bary=corner_bary, rig=rig, suit=suit, skeleton=skeleton, seed=seed,
+                                     attrs=_truth_attrs(rig, muscles, body),
+                                     static=_static_truth(corner_face, corner_bary, straddles, marker_muscle,
+                                                          corner_muscle))
+        preset = replace(preset, shots=())
     for k, name in enumerate(preset.shots):
         shot = protocol[name]
         log.info(f"synth: shot {name} ({k + 1}/{len(preset.shots)})")
         true = make_motion(shot.exercise, body, duration_s=preset.duration_s, fps=FPS, seed=seed * 1000 + k)
         seen_rot, seen_root = mocap_pose_error(true.local_rotations, true.root_translation, seed=seed * 1000 + k)
         load = loads[shot.load]
-        local_t = np.broadcast_to(body.offsets, true.local_rotations.shape[:2] + (3,)).copy()
-        local_t[:, 0] = true.root_translation
-        world = forward_kinematics(body.parents, true.local_rotations, local_t)
-        transforms = relative_transforms(world, body.bind_world)
-        truth = tissue_model.true_displacements(tissue, true.local_rotations, load, transforms)
-        posed = linear_blend_skinning(body.vertices[None] + truth.d_skin, body.weights, transforms)
-        landmarks = landmark_points(posed, faces, corner_face, corner_bary)          # (T, L, 3)
-        canon = landmark_points(truth.d_skin, faces, corner_face, corner_bary)       # true canonical residuals
+        chunk = pose_truth(body, tissue, faces, corner_face, corner_bary, rig, true.local_rotations,
+                           true.root_translation, load)
+        posed, landmarks, canon, truth = chunk["posed"], chunk["landmarks"], chunk["residuals"], chunk["tissue"]
+        visible, corners2d, side, angle = chunk["visible"], chunk["corners2d"], chunk["side"], chunk["angle"]
         T = len(posed)
-        visible = np.stack([landmark_visibility(posed[t], faces, landmarks[t], rig) for t in range(T)])
-        from soma_cli.capture.camera_model import project
-
-        corners2d = project(landmarks.reshape(-1, 3), rig.K, rig.dist, rig.R, rig.t).reshape(len(rig), T, L, 2)
-        corners2d = np.where(visible.transpose(1, 0, 2)[..., None], corners2d, np.nan).transpose(1, 0, 2, 3)
-        side, angle = marker_view_geometry(landmarks, rig)
-        marker_seen = visible.reshape(T, len(rig), M, 4).all(-1)
-        side = np.where(marker_seen, side, np.nan)
-        angle = np.where(marker_seen, angle, np.nan)
 
         shot_dir = out / "shots" / name
         (shot_dir / "videos").mkdir(parents=True, exist_ok=True)
@@ -310,30 +355,32 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
         write_contact_sheet(out / "preview.png", body, faces, atlas, atlas_image, rig, arrays, preset, seed)
 
     # 9. truth store and index
-    offsets = np.concatenate([[0], np.cumsum([m["frames"] for m in shots_meta])]).astype(np.int64)
-    with create_store(out / "truth" / "truth.zarr", "truth", force=True,
-                      attrs={"shots": [m["name"] for m in shots_meta], "fps": FPS, "cameras": rig.names,
-                             "muscle_names": [m.name for m in muscles], "joint_names": list(body.joint_names),
-                             "muscle_vertex_offsets": np.cumsum([0] + [len(m.vertices) for m in muscles]).tolist()}) as w:
-        w.write("shot_offsets", offsets)
-        chunk_t = 32
-        w.write("landmarks", np.concatenate(arrays["landmarks"]), chunks=(chunk_t, L, 3))
-        w.write("residuals", np.concatenate(arrays["residuals"]), chunks=(chunk_t, L, 3))
-        w.write("visible", np.concatenate(arrays["visible"]), chunks=(chunk_t, len(rig), L))
-        w.write("corners2d", np.concatenate(arrays["corners2d"]), chunks=(chunk_t, len(rig), L, 2))
-        w.write("marker_side_px", np.concatenate(arrays["side"]), chunks=(chunk_t, len(rig), M))
-        w.write("marker_angle_deg", np.concatenate(arrays["angle"]), chunks=(chunk_t, len(rig), M))
-        w.write("pose6d", np.concatenate(arrays["pose6d"]), chunks=(chunk_t, J, 6))
-        w.write("root_translation", np.concatenate(arrays["root"]))
-        N = len(body.vertices)
-        w.write("d_musc", np.concatenate(arrays["d_musc"]), chunks=(chunk_t, N, 3))
-        w.write("d_skin", np.concatenate(arrays["d_skin"]), chunks=(chunk_t, N, 3))
-        w.write("d_muscles", np.concatenate(arrays["d_muscles"]), chunks=(chunk_t, arrays["d_muscles"][0].shape[1], 3))
-        w.write("corner_face", corner_face.reshape(-1))
-        w.write("corner_bary", corner_bary.reshape(-1, 3))
-        w.write("straddles_seam", straddles)
-        w.write("marker_muscle", marker_muscle)
-        w.write("load", np.array([m["load_factor"] for m in shots_meta]))
+    if minutes is None:  # (a recording wrote its truth store as it went: write_recording)
+        offsets = np.concatenate([[0], np.cumsum([m["frames"] for m in shots_meta])]).astype(np.int64)
+        with create_store(out / "truth" / "truth.zarr", "truth", force=True,
+                          attrs={"shots": [m["name"] for m in shots_meta], "fps": FPS, "cameras": rig.names,
+                                 "muscle_names": [m.name for m in muscles], "joint_names": list(body.joint_names),
+                                 "muscle_vertex_offsets": np.cumsum([0] + [len(m.vertices) for m in muscles]).tolist()}) as w:
+            w.write("shot_offsets", offsets)
+            chunk_t = 32
+            w.write("landmarks", np.concatenate(arrays["landmarks"]), chunks=(chunk_t, L, 3))
+            w.write("residuals", np.concatenate(arrays["residuals"]), chunks=(chunk_t, L, 3))
+            w.write("visible", np.concatenate(arrays["visible"]), chunks=(chunk_t, len(rig), L))
+            w.write("corners2d", np.concatenate(arrays["corners2d"]), chunks=(chunk_t, len(rig), L, 2))
+            w.write("marker_side_px", np.concatenate(arrays["side"]), chunks=(chunk_t, len(rig), M))
+            w.write("marker_angle_deg", np.concatenate(arrays["angle"]), chunks=(chunk_t, len(rig), M))
+            w.write("pose6d", np.concatenate(arrays["pose6d"]), chunks=(chunk_t, J, 6))
+            w.write("root_translation", np.concatenate(arrays["root"]))
+            N = len(body.vertices)
+            w.write("d_musc", np.concatenate(arrays["d_musc"]), chunks=(chunk_t, N, 3))
+            w.write("d_skin", np.concatenate(arrays["d_skin"]), chunks=(chunk_t, N, 3))
+            w.write("d_muscles", np.concatenate(arrays["d_muscles"]), chunks=(chunk_t, arrays["d_muscles"][0].shape[1], 3))
+            w.write("corner_face", corner_face.reshape(-1))
+            w.write("corner_bary", corner_bary.reshape(-1, 3))
+            w.write("straddles_seam", straddles)
+            w.write("corner_muscle", corner_muscle)
+            w.write("marker_muscle", marker_muscle)
+            w.write("load", np.array([m["load_factor"] for m in shots_meta]))
 
     meta = {
         "name": out.name, "preset": preset.name, "seed": seed, "fps": FPS, "units": "m", "up": "y",
@@ -355,11 +402,9 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
 def write_truth_detections(path: Path, corners2d, side, angle, suit, rig, *, seed: int, inputs) -> None:
     """A detections store (the layout soma detect writes) from the truth's corners (synth.detection_model)."""
     from soma_cli.capture.detection import frame_offsets, id_to_marker_table, row_order
-    from soma_cli.formats.cameras import cameras_to_json_dict
     from soma_cli.formats.store import create_store
     from soma_cli.formats.suit import DICTIONARY_SIZES
-    from soma_cli.synth.detection_model import (CORNER_NOISE_PX, MISS_RATE, WRONG_ID_RATE,
-                                                detections_from_truth)
+    from soma_cli.synth.detection_model import detections_from_truth
 
     n_ids = DICTIONARY_SIZES[suit.dictionary]
     camera, frame, ids, corners, quality = detections_from_truth(corners2d, side, angle, suit.ids, n_ids=n_ids,
@@ -368,17 +413,7 @@ def write_truth_detections(path: Path, corners2d, side, angle, suit, rig, *, see
     filled = np.zeros(len(frame), dtype=bool)
     order = row_order(camera, frame, filled, ids, corners)
     T, C = corners2d.shape[:2]
-    M = len(suit.ids)
-    attrs = {
-        "cameras": rig.names, "image_sizes": rig.sizes.tolist(), "fps": float(rig[0].fps or 25.0), "n_frames": T,
-        "dictionary": suit.dictionary, "calibration": cameras_to_json_dict(rig), "n_markers": M,
-        "n_landmarks": 4 * M, "max_gap": 0, "frame_counts": [T] * C, "corrupt_frames": [0] * C,
-        "suit": {"format": "soma-suit", "version": 1, "dictionary": suit.dictionary,
-                 "marker_size_m": float(suit.marker_size_m), "quiet_zone_cells": int(suit.quiet_zone_cells),
-                 "markers": [{"id": int(i), "instance": int(n)} for i, n in zip(suit.ids, suit.instances)]},
-        "detector": {"model": "synth.detection_model", "miss_rate": MISS_RATE, "corner_noise_px": CORNER_NOISE_PX,
-                     "wrong_id_rate": WRONG_ID_RATE},
-    }
+    attrs = _detections_attrs(rig, suit, T)
     with create_store(path, "detections", force=True, inputs=inputs, attrs=attrs) as w:
         chunk = (max(1, min(len(order), 65536)),)
         w.write("camera", camera[order], chunks=chunk)
@@ -391,20 +426,306 @@ def write_truth_detections(path: Path, corners2d, side, angle, suit, rig, *, see
         w.write("offsets", frame_offsets(camera[order], frame[order], C, T), chunks=(1, T + 1))
 
 
-def _marker_muscles(body, layers, muscles, corner_face, corner_bary, faces) -> np.ndarray:
-    """True marker -> muscle assignment: the muscle whose layer region contains most of the marker's corner
-    triangle vertices (-1 when none): the muscle lying under the marker, known by construction."""
-    owner = np.full(len(body.vertices), -1, dtype=np.int64)
+def pose_truth(body, tissue, faces, corner_face, corner_bary, rig, local_rotations, root_translation, load,
+               *, with_2d: bool = True, flesh: bool = True) -> dict:
+    """The truth of T frames of a motion (module docstring, steps 5-7): local_rotations (T, J, 3, 3), root
+    translation (T, 3), load scalar or (T,) -> {"tissue": TissueTruth, "posed" (T, N, 3) skin,
+    "landmarks", "residuals" (T, L, 3), "visible" (T, C, L) and, with_2d, "corners2d" (T, C, L, 2) (NaN where
+    not visible), "side", "angle" (T, C, M) (NaN where the marker is not wholly visible)}.
+    flesh: with synth.tissue's step 4 (the dual-quaternion flesh correctives); without it the flesh follows LBS.
+    Frames are independent: any cut of a motion into time chunks gives the same truth."""
+    from soma_cli.body.kinematics import forward_kinematics
+    from soma_cli.body.lbs import linear_blend_skinning, relative_transforms
+    from soma_cli.capture.camera_model import project
+    from soma_cli.synth import tissue as tissue_model
+
+    local_t = np.broadcast_to(body.offsets, local_rotations.shape[:2] + (3,)).copy()
+    local_t[:, 0] = root_translation
+    world = forward_kinematics(body.parents, local_rotations, local_t)
+    transforms = relative_transforms(world, body.bind_world)
+    truth = tissue_model.true_displacements(tissue, local_rotations, load, transforms if flesh else None)
+    posed = linear_blend_skinning(body.vertices[None] + truth.d_skin, body.weights, transforms)
+    landmarks = landmark_points(posed, faces, corner_face, corner_bary)          # (T, L, 3)
+    canon = landmark_points(truth.d_skin, faces, corner_face, corner_bary)       # true canonical residuals
+    T, L, C = len(posed), landmarks.shape[1], len(rig)
+    point_faces = np.asarray(corner_face).reshape(-1)
+    visible = np.stack([landmark_visibility(posed[t], faces, landmarks[t], rig, point_faces) for t in range(T)])
+    out = {"tissue": truth, "posed": posed, "landmarks": landmarks, "residuals": canon, "visible": visible}
+    if with_2d:
+        corners2d = project(landmarks.reshape(-1, 3), rig.K, rig.dist, rig.R, rig.t).reshape(C, T, L, 2)
+        corners2d = np.where(visible.transpose(1, 0, 2)[..., None], corners2d, np.nan).transpose(1, 0, 2, 3)
+        side, angle = marker_view_geometry(landmarks, rig)
+        marker_seen = visible.reshape(T, C, L // 4, 4).all(-1)
+        out.update(corners2d=corners2d, side=np.where(marker_seen, side, np.nan),
+                   angle=np.where(marker_seen, angle, np.nan))
+    return out
+
+
+def _truth_attrs(rig, muscles, body) -> dict:
+    return {"fps": 25.0, "cameras": rig.names, "muscle_names": [m.name for m in muscles],
+            "joint_names": list(body.joint_names),
+            "muscle_vertex_offsets": np.cumsum([0] + [len(m.vertices) for m in muscles]).tolist()}
+
+
+def _static_truth(corner_face, corner_bary, straddles, marker_muscle, corner_muscle=None) -> dict:
+    """The truth arrays that do not depend on time."""
+    out = {"corner_face": np.asarray(corner_face).reshape(-1), "corner_bary": np.asarray(corner_bary).reshape(-1, 3),
+           "straddles_seam": straddles, "marker_muscle": marker_muscle}
+    if corner_muscle is not None:
+        out["corner_muscle"] = corner_muscle
+    return out
+
+
+def recording_chunk_frames(n_cameras: int, n_landmarks: int) -> int:
+    """Frames per time chunk of a recording: the power of two (1..64) within CHUNK_BUDGET."""
+    frames = CHUNK_BUDGET / max(1, n_cameras * n_landmarks)
+    return int(2 ** np.clip(np.floor(np.log2(max(frames, 1.0))), 0, 6))
+
+
+class _BvhAppender:
+    """A BVH file written piece by piece (the HIERARCHY and frame count first), via a temporary file renamed
+    into place by `close` (after checking that exactly n_frames frames came)."""
+
+    def __init__(self, path: Path, skeleton, n_frames: int, frame_time: float):
+        from soma_cli.formats import bvh as bvh_format
+
+        self.path, self.skeleton, self.n_frames, self.frame_time = Path(path), skeleton, n_frames, frame_time
+        self.tmp = self.path.with_name(f".{self.path.name}.partial")
+        J = skeleton.n_joints
+        rest = bvh_format.motion_from_rotations(skeleton, np.broadcast_to(np.eye(3), (1, J, 3, 3)),
+                                                skeleton.offsets[None, 0], frame_time)
+        header = bvh_format.format_bvh(rest).splitlines()
+        frames_line = header.index("Frames: 1")
+        header[frames_line] = f"Frames: {n_frames}"
+        self.file = open(self.tmp, "w", encoding="utf-8")
+        self.file.write("\n".join(header[:frames_line + 2]) + "\n")
+        self.written = 0
+
+    def append(self, local_rotations, root_translation) -> None:
+        from soma_cli.formats import bvh as bvh_format
+
+        values = bvh_format.motion_from_rotations(self.skeleton, local_rotations, root_translation,
+                                                  self.frame_time).values
+        if not np.all(np.isfinite(values)):
+            raise ValueError("cannot write non-finite values to BVH")
+        self.file.write("".join(" ".join(map(repr, row)) + "\n" for row in values.tolist()))
+        self.written += len(values)
+
+    def close(self) -> None:
+        self.file.close()
+        if self.written != self.n_frames:
+            raise RuntimeError(f"{self.path}: {self.written} frames written, {self.n_frames} announced")
+        self.tmp.replace(self.path)
+
+
+class _DetectionRows:
+    """The detections of a recording, gathered chunk by chunk in one raw file per camera (inside the partial
+    store, removed before it is committed), then copied camera after camera into the store's columns: a
+    detections store is sorted by camera first, and the chunks come in time order."""
+
+    ROW = np.dtype([("frame", "<i4"), ("marker", "<i4"), ("marker_id", "<i2"), ("corners", "<f4", (4, 2)),
+                    ("quality", "<f4", (4,))])
+    BLOCK_ROWS = 1 << 20
+
+    def __init__(self, folder: Path, n_cameras: int, n_frames: int):
+        folder.mkdir(parents=True, exist_ok=True)
+        self.folder = folder
+        self.files = [open(folder / f"{c:04d}.rows", "wb") for c in range(n_cameras)]
+        self.counts = np.zeros((n_cameras, n_frames), dtype=np.int32)
+
+    def add(self, start: int, camera, frame, marker, ids, corners, quality) -> None:
+        """Rows of frames start.. (frame relative to start), any order."""
+        from soma_cli.capture.detection import row_order
+
+        frame = frame + start
+        order = row_order(camera, frame, np.zeros(len(frame), bool), ids, corners)
+        rows = np.empty(len(order), dtype=self.ROW)
+        camera = camera[order]
+        rows["frame"], rows["marker"], rows["marker_id"] = frame[order], marker[order], ids[order]
+        rows["corners"], rows["quality"] = corners[order], quality[order]
+        bounds = np.searchsorted(camera, np.arange(len(self.files) + 1))
+        for c, f in enumerate(self.files):
+            if bounds[c + 1] > bounds[c]:
+                rows[bounds[c]:bounds[c + 1]].tofile(f)
+        np.add.at(self.counts, (camera, rows["frame"]), 1)
+
+    def write_columns(self, writer, chunk_rows: int = 65536) -> int:
+        """Append every camera's rows to the store's columns; write offsets. -> number of detections."""
+        for f in self.files:
+            f.close()
+        columns = {name: writer.create_array(name, (0,) + shape, chunks=(chunk_rows,) + shape)
+                   for name, shape in (("camera", ()), ("frame", ()), ("marker", ()), ("marker_id", ()),
+                                       ("corners", (4, 2)), ("quality", (4,)), ("filled", ()))}
+        for c in range(len(self.files)):
+            path = self.folder / f"{c:04d}.rows"
+            total = path.stat().st_size // self.ROW.itemsize
+            for first in range(0, total, self.BLOCK_ROWS):
+                rows = np.fromfile(path, dtype=self.ROW, count=min(self.BLOCK_ROWS, total - first),
+                                   offset=first * self.ROW.itemsize)
+                values = {"camera": np.full(len(rows), c), "frame": rows["frame"], "marker": rows["marker"],
+                          "marker_id": rows["marker_id"], "corners": rows["corners"], "quality": rows["quality"],
+                          "filled": np.zeros(len(rows), bool)}
+                for name, array in columns.items():
+                    array.append(np.asarray(values[name], dtype=array.dtype))
+            path.unlink()
+        counts = self.counts.astype(np.int64)                         # (C, T), T >= 1
+        ends = np.cumsum(counts.ravel()).reshape(counts.shape)
+        offsets = np.concatenate([ends - counts, ends[:, -1:]], axis=1)
+        writer.write("offsets", offsets, chunks=(1, counts.shape[1] + 1))
+        self.folder.rmdir()
+        return int(counts.sum())
+
+
+def _detections_attrs(rig, suit, n_frames: int) -> dict:
+    """Root attributes of a detections store made by synth.detection_model (the layout soma detect writes)."""
+    from soma_cli.formats.cameras import cameras_to_json_dict
+    from soma_cli.synth.detection_model import CORNER_NOISE_PX, MISS_RATE, WRONG_ID_RATE
+
+    C, M = len(rig), len(suit.ids)
+    return {
+        "cameras": rig.names, "image_sizes": rig.sizes.tolist(), "fps": float(rig[0].fps or 25.0),
+        "n_frames": n_frames, "dictionary": suit.dictionary, "calibration": cameras_to_json_dict(rig), "n_markers": M,
+        "n_landmarks": 4 * M, "max_gap": 0, "frame_counts": [n_frames] * C, "corrupt_frames": [0] * C,
+        "suit": {"format": "soma-suit", "version": 1, "dictionary": suit.dictionary,
+                 "marker_size_m": float(suit.marker_size_m), "quiet_zone_cells": int(suit.quiet_zone_cells),
+                 "markers": [{"id": int(i), "instance": int(n)} for i, n in zip(suit.ids, suit.instances)]},
+        "detector": {"model": "synth.detection_model", "miss_rate": MISS_RATE, "corner_noise_px": CORNER_NOISE_PX,
+                     "wrong_id_rate": WRONG_ID_RATE},
+    }
+
+
+def write_recording(out: Path, minutes: float, *, body, tissue, faces, corner_face, corner_bary, rig, suit,
+                    skeleton, seed: int, attrs: dict, static: dict) -> list[dict]:
+    """The one shot of `soma synth --minutes`: shots/recording/{motion.bvh, detections.zarr},
+    truth/motions/recording.bvh and truth/truth.zarr, all written in time chunks of
+    `recording_chunk_frames` frames, so memory does not grow with the length. The motion is the protocol
+    performed over and over (synth.motions.recording_plan, recording_motion); the detections come from the
+    truth by synth.detection_model, seeded per chunk. The soft tissue is synth.tissue's without the flesh
+    correctives (RECORDING_FLESH). The truth store holds landmarks, residuals, visible,
+    pose6d, root_translation and the canonical displacements; the per-camera 2D arrays (corners2d,
+    marker_side_px, marker_angle_deg: C x L values per frame) are left out, the detections store stands for
+    them. Returns the shot's subject.json entry (with "segments": exercise, shot, load, start, frames)."""
+    from soma_cli.body.rotations import matrix_to_rot6d
+    from soma_cli.capture.detection import id_to_marker_table
+    from soma_cli.formats.store import create_store
+    from soma_cli.formats.suit import DICTIONARY_SIZES
+    from soma_cli.synth.detection_model import detections_from_truth
+    from soma_cli.synth.motions import FPS, recording_motion, recording_plan
+
+    plan = recording_plan(float(minutes) * 60.0, seed=seed, fps=FPS)
+    n_frames = sum(segment.n_frames for segment in plan)
+    C, L, J, N = len(rig), 4 * len(suit.ids), skeleton.n_joints, len(body.vertices)
+    step = recording_chunk_frames(C, L)
+    n_ids = DICTIONARY_SIZES[suit.dictionary]
+    id_table = id_to_marker_table(n_ids, suit.ids)
+    shot_dir = out / "shots" / RECORDING_SHOT
+    (shot_dir / "videos").mkdir(parents=True, exist_ok=True)
+    log.info(f"synth: recording of {minutes:g} min ({n_frames} frames, {len(plan)} exercise segments) in chunks "
+             f"of {step} frames")
+    seen_bvh = _BvhAppender(shot_dir / "motion.bvh", skeleton, n_frames, 1.0 / FPS)
+    true_bvh = _BvhAppender(out / "truth/motions" / f"{RECORDING_SHOT}.bvh", skeleton, n_frames, 1.0 / FPS)
+    segments, loads = [], []
+    with create_store(out / "truth" / "truth.zarr", "truth", force=True,
+                      attrs={**attrs, "shots": [RECORDING_SHOT], "fps": FPS}) as truth_w, \
+            create_store(shot_dir / "detections.zarr", "detections", force=True, inputs=[out / "cameras.json"],
+                         attrs=_detections_attrs(rig, suit, n_frames)) as detections_w:
+        def array(name, shape, dtype="float32"):
+            return truth_w.create_array(name, (n_frames,) + shape, chunks=(step,) + shape, dtype=dtype)
+
+        truth_arrays = {"landmarks": array("landmarks", (L, 3)), "residuals": array("residuals", (L, 3)),
+                        "visible": array("visible", (C, L), "bool"), "pose6d": array("pose6d", (J, 6)),
+                        "root_translation": array("root_translation", (3,)), "d_musc": array("d_musc", (N, 3)),
+                        "d_skin": array("d_skin", (N, 3))}
+        rows = _DetectionRows(detections_w.partial / "_rows", C, n_frames)
+        pending: list[tuple] = []          # (rotations, root, load) of frames not processed yet (< step)
+        done = 0
+
+        def process(rotations, root, load, start):
+            chunk = pose_truth(body, tissue, faces, corner_face, corner_bary, rig, rotations, root, load,
+                               flesh=RECORDING_FLESH)
+            stop = start + len(rotations)
+            truth = chunk["tissue"]
+            values = {"landmarks": chunk["landmarks"], "residuals": chunk["residuals"], "visible": chunk["visible"],
+                      "pose6d": matrix_to_rot6d(rotations), "root_translation": root,
+                      "d_musc": truth.d_musc, "d_skin": truth.d_skin}
+            if "d_muscles" not in truth_arrays:
+                truth_arrays["d_muscles"] = array("d_muscles", (truth.d_muscles.shape[1], 3))
+            values["d_muscles"] = truth.d_muscles
+            for name, target in truth_arrays.items():
+                target[start:stop] = np.asarray(values[name], dtype=target.dtype)
+            camera, frame, ids, corners, quality = detections_from_truth(
+                chunk["corners2d"], chunk["side"], chunk["angle"], suit.ids, n_ids=n_ids,
+                seed=[int(seed), 31337, start])
+            rows.add(start, camera, frame, id_table[ids], ids, corners, quality)
+
+        def flush(final: bool) -> int:
+            """Process the pending frames in chunks of `step` (and, final, the rest) -> frames processed."""
+            nonlocal pending, done
+            if not pending:
+                return 0
+            rot, root, load = (np.concatenate([p[i] for p in pending]) for i in range(3))
+            first = done
+            while len(rot) >= step or (final and len(rot)):
+                take = min(step, len(rot))
+                process(rot[:take], root[:take], load[:take], done)
+                done += take
+                rot, root, load = rot[take:], root[take:], load[take:]
+            pending = [(rot, root, load)] if len(rot) else []
+            return done - first
+
+        with log.progress("synth: recording", total=n_frames, unit="frames") as advance:
+            for piece in recording_motion(skeleton, plan, fps=FPS, error_seed=seed):
+                first = done + sum(len(p[0]) for p in pending)
+                segments.append({"exercise": piece.shot.exercise if piece.shot else "return",
+                                 "shot": piece.shot.name if piece.shot else None, "load": piece.load,
+                                 "start": int(first), "frames": piece.n_frames})
+                seen_bvh.append(piece.seen_rotations, piece.seen_translation)
+                true_bvh.append(piece.local_rotations, piece.root_translation)
+                load = np.full(piece.n_frames, LOAD_FACTORS[piece.load])
+                loads.append(load.sum())
+                pending.append((piece.local_rotations, piece.root_translation, load))
+                advance(flush(final=False))
+            advance(flush(final=True))
+        assert done == n_frames, (done, n_frames)
+        seen_bvh.close()
+        true_bvh.close()
+        truth_w.write("shot_offsets", np.array([0, n_frames], dtype=np.int64))
+        load_factor = float(np.sum(loads) / n_frames)
+        truth_w.write("load", np.array([load_factor]))
+        for name, value in static.items():
+            truth_w.write(name, value)
+        truth_w.attrs["segments"] = segments
+        n_detections = rows.write_columns(detections_w)
+    log.info(f"synth: recording: {n_detections} detections in {n_frames} frames of {C} cameras")
+    return [{"name": RECORDING_SHOT, "exercise": "protocol", "round": 1, "load": "mixed",
+             "load_factor": load_factor, "split": "train", "frames": n_frames,
+             "motion": f"shots/{RECORDING_SHOT}/motion.bvh", "videos": f"shots/{RECORDING_SHOT}/videos",
+             "detections": f"shots/{RECORDING_SHOT}/detections.zarr", "segments": segments}]
+
+
+def _marker_muscles(muscles, corner_face: np.ndarray, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """True landmark -> muscle and marker -> muscle maps, known by construction.
+
+    muscles: synth.muscles.Muscle list, corner_face (M, 4) skin faces of the true corners, n_faces F ->
+    corner_muscle (4M,) int32, marker_muscle (M,) int32, -1 = none.
+
+    An individual muscle's top is the patch of muscle-layer faces `region_faces`, and the muscle layer has
+    the skin's topology (its face f lies under skin face f, the two bounding one prism of the fat). So the
+    muscle under a corner is the one whose top patch holds the corner's skin face; muscles never share a
+    face (a free ring of vertices lies between them), so there is at most one. A marker's muscle is the one
+    under at least 3 of its 4 corners (-1 otherwise: a marker over no muscle, or across a muscle's border).
+    """
+    face_muscle = np.full(n_faces, -1, dtype=np.int32)
     for k, m in enumerate(muscles):
-        owner[m.region] = k
-    tri = faces[corner_face.reshape(-1)]                        # (L, 3)
-    votes = owner[tri].reshape(len(corner_face), -1)            # (M, 12)
-    result = np.full(len(corner_face), -1, dtype=np.int32)
-    for m_index in range(len(corner_face)):
-        v = votes[m_index][votes[m_index] >= 0]
-        if len(v) * 2 > votes.shape[1]:
-            result[m_index] = np.bincount(v).argmax()
-    return result
+        face_muscle[m.region_faces] = k
+    corner_muscle = face_muscle[np.asarray(corner_face, dtype=np.int64).reshape(-1)]
+    per_marker = corner_muscle.reshape(-1, 4)
+    marker_muscle = np.full(len(per_marker), -1, dtype=np.int32)
+    for m, row in enumerate(per_marker):
+        values, counts = np.unique(row[row >= 0], return_counts=True)
+        if len(values) and counts.max() >= 3:
+            marker_muscle[m] = values[counts.argmax()]
+    return corner_muscle, marker_muscle
 
 
 def write_contact_sheet(path: Path, body, faces, atlas, atlas_image, rig, arrays, preset, seed) -> None:
