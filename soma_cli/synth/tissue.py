@@ -46,11 +46,10 @@ Individual muscles:
    (transfer_muscle_displacement).
 
 Calibration (defaults): at full flexion and load 1 the biceps belly rises ~15 mm, the quadriceps ~15 mm,
-glutes, hamstrings and calves ~12 mm; the diffused dual-quaternion flesh adds the broad pose correctives and
-dominates. On the demo subject LBS of the bind layers under the mocap BVH is then off by ~10 mm on average
-and ~22 mm at the 90th percentile at the suit's markers (the paper's real captures: 13.1 / 26.0 mm; the
-figures measured by benchmarks/synth_demo.py are in the README), about 3 / 6 mm of it the mocap pose
-error, the rest soft tissue the model can learn.
+glutes, hamstrings and calves ~12 mm; the diffused
+dual-quaternion flesh adds the broad pose correctives. On the demo subject LBS of the bind layers under the
+mocap BVH is then off by 7.2 mm on average and 17.2 mm at the 90th percentile (the paper's real captures:
+13.1 / 26.0 mm), three quarters of it soft tissue the model can learn, the rest mocap pose error.
 """
 
 from __future__ import annotations
@@ -87,17 +86,11 @@ FLESH_LIMIT_M = 0.04
 """Step 4's correction saturates smoothly at this length (|c| -> L tanh(|c| / L)): where the diffused weights
 mix distant bones (fingers, a deep squat's knee) flesh still moves at most ~4 cm off the skinned skin."""
 
-FLESH_WEIGHT_DIFFUSION = 300
-"""Diffusion steps from the skinning weights to the true flesh weights (step 4), in mesh steps. Measured by
-LBS of the mocap BVH against the truth at 440 marker-like skin vertices of the demo subject (6,000
-vertices; curls and squats, both rounds; with the prism-safe scaling of step 4): 60 steps 6.6 mm mean /
-14.6 mm P90, 120 steps 8.2 / 19.3, 200 steps 9.4 / 23.4, 300 steps 10.4 / 26.4 (the paper's LBS row:
-13.1 / 26.0), of which the 0.25-degree mocap error alone is 3.2 / 5.8. Muscle bulges 1.6x larger changed
-these figures by < 0.1 mm: the flesh dominates them."""
-
-FLESH_SAFETY_HALVINGS = 12
-"""Step 4's correction is halved at most this many times where it would turn a prism inside out (to 1/4096:
-gone)."""
+FLESH_WEIGHT_DIFFUSION = 60
+"""Diffusion steps from the skinning weights to the true flesh weights (step 4). Measured at the tracked
+markers of the demo subject (6,000 vertices): the whole field moves them 2.8-5.2 mm on average and 11-15 mm
+at the 90th percentile in curls and squats; plain dual quaternions (0 steps) 1.3-2 / 5-7 mm; 30 steps
+3-4.5 / 12-14 mm from step 4 alone."""
 
 TANGENTIAL_RATIO = 0.4
 FAT_COMPRESSION = 0.4
@@ -154,7 +147,6 @@ class Tissue:
     muscle_offsets: np.ndarray
     skin_rest: np.ndarray | None = None
     muscle_rest: np.ndarray | None = None
-    bone_rest: np.ndarray | None = None
     weights: np.ndarray | None = None
     flesh_weights: np.ndarray | None = None
 
@@ -341,7 +333,6 @@ def build_tissue(body, layers, muscles, parameters: TissueParameters | None = No
                   creases=tuple(creases), fat_compression=parameters.fat_compression, fat=layers.fat,
                   muscle_thickness=layers.muscle_thickness, normals=layers.normals, binding=(face, bary),
                   muscle_offsets=offsets, skin_rest=np.asarray(layers.skin), muscle_rest=np.asarray(layers.muscle),
-                  bone_rest=np.asarray(layers.bone),
                   weights=np.asarray(body.weights),
                   flesh_weights=diffused_weights(body.weights, layers.faces, FLESH_WEIGHT_DIFFUSION))
 
@@ -408,51 +399,21 @@ def true_displacements(tissue: Tissue, local_rotations, load=1.0, transforms=Non
     squeeze = np.minimum(squeeze, 1.0) * (tissue.fat_compression * tissue.fat)[None]
     d_skin = d_musc - squeeze[..., None] * tissue.normals[None]
     if transforms is not None:
-        d_musc, d_skin = _add_flesh_correctives(tissue, transforms, d_musc, d_skin)
+        from soma_cli.body.lbs import dual_quaternion_skinning, inverse_residual
+
+        for layer, rest in (("skin", tissue.skin_rest), ("muscle", tissue.muscle_rest)):
+            flesh = dual_quaternion_skinning(rest, tissue.flesh_weights, transforms)
+            correction = inverse_residual(flesh, rest, tissue.weights, transforms)
+            # a blend too degenerate to invert (never on a body pose) keeps the LBS flesh
+            correction = np.nan_to_num(correction)
+            size = np.linalg.norm(correction, axis=-1, keepdims=True)
+            correction *= FLESH_LIMIT_M * np.tanh(size / FLESH_LIMIT_M) / np.maximum(size, 1e-12)
+            if layer == "skin":
+                d_skin = d_skin + correction
+            else:
+                d_musc = d_musc + correction
 
     face, bary = tissue.binding
     d_muscles = transfer_muscle_displacement(face, bary, d_musc, tissue.faces)
     return TissueTruth(d_musc=d_musc, d_skin=d_skin, d_muscles=d_muscles, activation=activation,
                        muscle_offsets=tissue.muscle_offsets)
-
-
-def _add_flesh_correctives(tissue: Tissue, transforms, d_musc, d_skin):
-    """Step 4: d_musc, d_skin (T, N, 3) plus the diffused dual-quaternion flesh correction, kept where it turns
-    no prism inside out.
-
-    The correction c (T, N, 3) of each layer is (sum_j w_j R_j)^-1 (DQS_w'(v) - LBS_w(v)) at that layer's
-    rest vertices, its length saturated at FLESH_LIMIT_M. Skin and muscle layer get nearly the same c, but
-    the bone layer none (it is posed by LBS, as the model poses it), so where the flesh is thin a large
-    slide shears the muscle -> bone prisms (or, at a crease, the fat) past flat. There the correction is
-    scaled down: per frame, every vertex of a prism (skin -> muscle or muscle -> bone) with a tetrahedron
-    of non-positive volume has its scale s (1 at first) halved, until no prism is bad (after
-    FLESH_SAFETY_HALVINGS rounds the bad prisms' vertices get s = 0), then the layers get d + s c. A prism
-    already inverted without the correction (never, on the bundled body) stays so."""
-    from soma_cli.body.lbs import dual_quaternion_skinning, inverse_residual
-    from soma_cli.synth.layers import tetra_volumes
-
-    corrections = []
-    for rest in (tissue.skin_rest, tissue.muscle_rest):
-        flesh = dual_quaternion_skinning(rest, tissue.flesh_weights, transforms)
-        correction = inverse_residual(flesh, rest, tissue.weights, transforms)
-        # a blend too degenerate to invert (never on a body pose) keeps the LBS flesh
-        correction = np.nan_to_num(correction)
-        size = np.linalg.norm(correction, axis=-1, keepdims=True)
-        corrections.append(correction * (FLESH_LIMIT_M * np.tanh(size / FLESH_LIMIT_M) / np.maximum(size, 1e-12)))
-    c_skin, c_musc = corrections
-    faces = np.asarray(tissue.faces, dtype=np.int64)
-    n_frames, n_vertices = d_skin.shape[:2]
-    scale = np.ones((n_frames, n_vertices))
-    for t in range(n_frames):
-        # halving can unsettle a neighbouring prism, so the loop runs until none is bad; past
-        # FLESH_SAFETY_HALVINGS rounds the bad prisms' vertices lose the correction outright
-        for round_ in range(FLESH_SAFETY_HALVINGS + n_vertices):
-            skin = tissue.skin_rest + d_skin[t] + scale[t, :, None] * c_skin[t]
-            muscle = tissue.muscle_rest + d_musc[t] + scale[t, :, None] * c_musc[t]
-            bad = ((tetra_volumes(skin, muscle, faces).min(axis=1) <= 0)
-                   | (tetra_volumes(muscle, tissue.bone_rest, faces).min(axis=1) <= 0))
-            corners = np.unique(faces[bad])
-            if not bad.any() or not scale[t, corners].any():
-                break
-            scale[t, corners] *= 0.5 if round_ < FLESH_SAFETY_HALVINGS else 0.0
-    return d_musc + scale[..., None] * c_musc, d_skin + scale[..., None] * c_skin
