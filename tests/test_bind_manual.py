@@ -75,8 +75,12 @@ def uv_stretch_mm_per_px(vertices, faces, corner_px) -> np.ndarray:
     e_px = np.stack([corner_px[:, 1] - corner_px[:, 0], corner_px[:, 2] - corner_px[:, 0]], axis=2)    # (F, 2, 2)
     tri = vertices[faces]
     e_3d = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]], axis=2)                          # (F, 3, 2)
-    jacobian = e_3d @ np.linalg.inv(e_px)                                                           # (F, 3, 2)
-    return np.linalg.svd(jacobian, compute_uv=False)[:, 0] * 1e3
+    # a face with no area in the atlas (the demo's atlas has a few) cannot be clicked: infinite stretch
+    flat = np.abs(np.linalg.det(e_px)) < 1e-9
+    stretch = np.full(len(faces), np.inf)
+    jacobian = e_3d[~flat] @ np.linalg.inv(e_px[~flat])                                             # (F, 3, 2)
+    stretch[~flat] = np.linalg.svd(jacobian, compute_uv=False)[:, 0] * 1e3
+    return stretch
 
 
 @pytest.fixture(scope="module")
