@@ -6,6 +6,14 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def default_sigint() -> None:
+    """preexec_fn for a child the test stops with SIGINT (Ctrl-C): a suite started in the background by a
+    non-interactive shell inherits SIGINT ignored, and Python then installs no KeyboardInterrupt handler."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 DATA = Path(__file__).resolve().parent / "data"
 
 pytest_plugins = ["conftest_reliability"]  # prints the reliability table (tests/reliability.py)

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, run_soma
+from conftest import REPO, default_sigint, run_soma
 
 WIDTH, HEIGHT = 640, 480
 SIDE = 84                       # marker side in texels: 6 cells of 14
@@ -443,7 +443,8 @@ def start_serving(subject, out: Path, *extra) -> tuple[subprocess.Popen, str]:
     """`soma annotate --serve` in a subprocess; returns it and the URL it printed on stderr."""
     process = subprocess.Popen([sys.executable, "-m", "soma_cli", "annotate", *map(str, base_args(subject)),
                                 "-o", str(out), "--serve", *extra], cwd=REPO, stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True, env={**os.environ, "SOMA_NO_PROGRESS": "1"})
+                               stderr=subprocess.PIPE, text=True, env={**os.environ, "SOMA_NO_PROGRESS": "1"},
+                               preexec_fn=default_sigint)
     deadline = time.monotonic() + 60
     seen = []
     while time.monotonic() < deadline:

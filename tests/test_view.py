@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import default_sigint
 from test_model import limb, limb_motion, planted_bulge
 from test_train_infer_cmd import JOINTS, MUSCLES, write_canonical, write_motion
 
@@ -366,7 +367,7 @@ def start_view(*args) -> tuple[subprocess.Popen, dict]:
     """`soma view ARGS --port 0` in a subprocess -> (process, its manifest line)."""
     process = subprocess.Popen([sys.executable, "-m", "soma_cli", "view", *map(str, args), "--port", "0"], cwd=REPO,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               env={**os.environ, "SOMA_NO_PROGRESS": "1"})
+                               env={**os.environ, "SOMA_NO_PROGRESS": "1"}, preexec_fn=default_sigint)
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline:
         ready, _, _ = select.select([process.stdout], [], [], 1.0)
