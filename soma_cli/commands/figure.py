@@ -10,8 +10,6 @@ cameras and lays the panels out.
 
 from __future__ import annotations
 
-import os
-import uuid
 from pathlib import Path
 from typing import List, Optional
 
@@ -323,17 +321,9 @@ def _write_png(path: Path, image) -> None:
     complete (a reader never sees half a figure; a failure or Ctrl-C leaves no temporary)."""
     import cv2
 
+    from soma_cli.formats.textfile import write_bytes_atomic
+
     ok, encoded = cv2.imencode(".png", image)
     if not ok:
         raise OSError(f"{path}: OpenCV could not encode the figure as PNG")
-    temporary = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
-    try:
-        with open(temporary, "xb") as stream:
-            stream.write(encoded.tobytes())
-        os.replace(temporary, path)
-    except OSError as error:
-        temporary.unlink(missing_ok=True)
-        raise InputError(f"{path}: cannot write: {error.strerror or error}") from None
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
+    write_bytes_atomic(path, encoded.tobytes())

@@ -11,13 +11,18 @@ from soma_cli.errors import InputError
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write `text` to a unique hidden temporary beside `path`, then rename it over `path`.
+    """Write `text` (UTF-8) to `path` atomically: `write_bytes_atomic`."""
+    write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> None:
+    """Write `data` to a unique hidden temporary beside `path`, then rename it over `path`.
     An OSError (full disk, no permission) becomes one InputError line; the temporary never stays."""
     path = Path(path)
     temporary = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
     try:
-        with open(temporary, "x", encoding="utf-8") as stream:
-            stream.write(text)
+        with open(temporary, "xb") as stream:
+            stream.write(data)
         os.replace(temporary, path)
     except OSError as error:
         temporary.unlink(missing_ok=True)
