@@ -100,6 +100,19 @@ def test_prism_volumes_of_offset_sphere_sum_to_shell_volume():
     assert abs(vols.sum() - shell) / shell < 0.01  # polyhedral approximation of the sphere
 
 
+def test_layer_prism_volumes_arrays_match_the_corner_rule_and_torch():
+    torch = pytest.importorskip("torch")
+    rng = np.random.default_rng(5)
+    faces = rng.integers(0, 40, (70, 3))
+    outer = rng.standard_normal((4, 40, 3))            # a batch of frames: (T, N, 3)
+    inner = outer + 0.2 * rng.standard_normal((4, 40, 3)) - [0, 0, 0.5]
+    expected = prism_volume(outer[:, faces], inner[:, faces])
+    np.testing.assert_allclose(layer_prism_volumes(outer, inner, faces), expected, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(layer_prism_volumes(outer[0], inner[0], faces), expected[0], rtol=1e-12, atol=1e-15)
+    on_torch = layer_prism_volumes(torch.from_numpy(outer), torch.from_numpy(inner), torch.from_numpy(faces))
+    np.testing.assert_allclose(on_torch.numpy(), expected, rtol=1e-12, atol=1e-15)
+
+
 def test_prism_volume_torch_matches_numpy_and_has_gradient():
     torch = pytest.importorskip("torch")
     rng = np.random.default_rng(2)

@@ -130,5 +130,22 @@ def prism_volume(outer, inner):
 
 
 def layer_prism_volumes(outer_vertices, inner_vertices, faces):
-    """Prism volumes between two layers sharing `faces`: (..., N, 3), (..., N, 3), (F, 3) -> (..., F)."""
-    return prism_volume(outer_vertices[..., faces, :], inner_vertices[..., faces, :])
+    """Prism volumes between two layers sharing `faces`: (..., N, 3), (..., N, 3), (F, 3) -> (..., F).
+    *numpy or torch*; `prism_volume`'s rule. On arrays it is evaluated on per-coordinate (..., F) gathers
+    rather than (..., F, 3, 3) corner blocks: the same arithmetic, ~4x faster (soma eval runs it on every
+    frame of two layer pairs)."""
+    if _is_torch(outer_vertices):
+        return prism_volume(outer_vertices[..., faces, :], inner_vertices[..., faces, :])
+    faces = np.asarray(faces, dtype=np.int64)
+    # x[k][c]: coordinate c of prism corner k (0-2 outer, 3-5 inner) of every face, (..., F) each
+    x = [[np.take(layer[..., c], faces[:, k], axis=-1) for c in range(3)]
+         for layer in (np.asarray(outer_vertices), np.asarray(inner_vertices)) for k in range(3)]
+    x1, x2, x3, x4, x5, x6 = x
+    d_xi = [(x1[c] + x2[c] + x3[c] - x4[c] - x5[c] - x6[c]) / 3.0 for c in range(3)]
+    total = 0.0
+    for xi in _GL_XI:
+        a = [xi * (x1[c] - x3[c]) + (1.0 - xi) * (x4[c] - x6[c]) for c in range(3)]
+        b = [xi * (x2[c] - x3[c]) + (1.0 - xi) * (x5[c] - x6[c]) for c in range(3)]
+        total = total + (d_xi[0] * (a[1] * b[2] - a[2] * b[1]) + d_xi[1] * (a[2] * b[0] - a[0] * b[2])
+                         + d_xi[2] * (a[0] * b[1] - a[1] * b[0]))
+    return total / 4.0
