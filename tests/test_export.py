@@ -186,6 +186,44 @@ def test_streamed_bvh_equals_the_whole_file_and_reports_bad_lines(tmp_path):
         list(open_bvh_stream(short).chunks(10))
 
 
+def test_streamed_bvh_frame_ranges_equal_the_whole_file_and_report_bad_lines(tmp_path):
+    from soma_cli.errors import InputError
+    from soma_cli.formats.bvh_stream import open_bvh_stream
+
+    whole = bvh.read_bvh(WALK)
+    lines = WALK.read_text().splitlines()
+    first_frame_line = next(i for i, line in enumerate(lines) if line.startswith("Frame Time")) + 1
+    # CRLF line ends and blank lines between frames: offsets are bytes, frames count non-blank lines
+    spaced = tmp_path / "spaced.bvh"
+    spaced.write_bytes(("\r\n".join(lines[:first_frame_line + 10] + ["", "  "] + lines[first_frame_line + 10:])
+                        + "\r\n").encode())
+    for path in (WALK, spaced):
+        stream = open_bvh_stream(path)
+        index = stream.frame_index()
+        assert len(index.lines) == whole.n_frames and index.offsets[-1] == path.stat().st_size
+        for first, stop in ((0, whole.n_frames), (0, 1), (9, 12), (37, 64), (whole.n_frames - 1, whole.n_frames)):
+            np.testing.assert_array_equal(stream.read_range(index.range(first, stop)).values,
+                                          whole.values[first:stop])
+        with pytest.raises(ValueError):
+            index.range(5, 5)
+    bad = tmp_path / "bad.bvh"  # frame 51 cut short: the range holding it names the file line and frame
+    bad.write_text("\n".join(lines[:first_frame_line + 50] + [lines[first_frame_line + 50][:20]]
+                             + lines[first_frame_line + 51:]) + "\n")
+    stream = open_bvh_stream(bad)
+    index = stream.frame_index()
+    stream.read_range(index.range(0, 50))  # the frames before it read fine
+    with pytest.raises(InputError, match=rf"bad.bvh:{first_frame_line + 51}: frame 51 has"):
+        stream.read_range(index.range(40, 60))
+    short = tmp_path / "short.bvh"
+    short.write_text("\n".join(lines[:-5]) + "\n")
+    with pytest.raises(InputError, match="96 frame lines but 'Frames: 101'"):
+        open_bvh_stream(short).frame_index()
+    long = tmp_path / "long.bvh"
+    long.write_text("\n".join(lines + lines[-2:]) + "\n")
+    with pytest.raises(InputError, match="more frame lines than 'Frames: 101'"):
+        open_bvh_stream(long).frame_index()
+
+
 def test_pc2_layout(tmp_path):
     from soma_cli.formats.pc2 import Pc2Writer, read_pc2
 

@@ -8,7 +8,9 @@ computed; the float layers are compressed with Blosc LZ4 + byte shuffle (~1.8x s
 the CPU of zarr's default Zstd, which would cost about as much as the networks; benchmarks/infer_speed.py).
 
 Every input check that needs no torch (the model folder and its config file, the canonical store, the muscle
-names, the BVH and its skeleton) runs before torch is imported (~2 s), so bad input fails at once.
+names, the BVH header and its skeleton) runs before torch is imported (~2 s), so bad input fails at once. The
+BVH's frames are read a chunk at a time (formats.bvh_stream), so memory does not grow with the motion's
+length; a bad frame line found on the way fails the command and leaves no store.
 """
 
 from __future__ import annotations
@@ -74,9 +76,10 @@ def infer(
     and attribute muscle_names. Prints one manifest line (kind "predictions") with frames and vertices.
     """
     from soma_cli.body import residuals as core
-    from soma_cli.commands.residuals import read_motion_on_bind_skeleton
+    from soma_cli.commands.residuals import check_motion_on_bind_skeleton
     from soma_cli.commands.train import DEVICES, _device
-    from soma_cli.formats.bvh import Motion, bvh_units_to_metres
+    from soma_cli.formats.bvh import bvh_units_to_metres
+    from soma_cli.formats.bvh_stream import open_bvh_stream
     from soma_cli.formats.manifest import default_output, emit, input_path
     from soma_cli.formats.store import create_store
 
@@ -90,9 +93,10 @@ def infer(
         raise InputError(f"--device {device!r}: choose one of {', '.join(DEVICES)}")
     setup = prepare_template(model_dir, bind, muscles or muscle is not None, muscle)
     canonical, selected = setup.canonical, setup.selected
-    shot_motion = read_motion_on_bind_skeleton(motion, units_m, bvh_units, setup.joint_names, setup.parents,
-                                               setup.bind_offsets, skeleton_tolerance, setup.canonical_path)
-    skeleton = shot_motion.skeleton
+    stream = open_bvh_stream(motion)  # the frames are read a chunk at a time, as they are predicted
+    skeleton = check_motion_on_bind_skeleton(stream.header, motion, units_m, bvh_units, setup.joint_names,
+                                             setup.parents, setup.bind_offsets, skeleton_tolerance,
+                                             setup.canonical_path).skeleton
     root_axes = [k for k, axis in enumerate("XYZ") if f"{axis}position" in skeleton.channels[0]]
 
     # 2. The model (validating its config imports torch) against the template.
@@ -109,8 +113,8 @@ def infer(
 
     # 3. Pose and prediction, one time chunk of `batch_size` frames at a time; a chunk is written by the
     # background thread while the next is computed (at most two chunks' outputs are held).
-    n_frames, n_vertices = shot_motion.n_frames, int(canonical["skin"].shape[0])
-    attrs = {"fps": shot_motion.fps, "motion": str(motion), "bvh_units_m": units_m, "model": str(model_dir),
+    n_frames, n_vertices = stream.n_frames, int(canonical["skin"].shape[0])
+    attrs = {"fps": stream.fps, "motion": str(motion), "bvh_units_m": units_m, "model": str(model_dir),
              "canonical": str(setup.canonical_path), "joint_names": setup.joint_names,
              "architecture": setup.config.architecture}
     if selected:
@@ -137,9 +141,9 @@ def infer(
 
         pending = None
         with log.progress("infer", total=n_frames, unit="frames") as advance:
-            for start in range(0, n_frames, step):
-                stop = min(start + step, n_frames)
-                window = Motion(skeleton, shot_motion.frame_time, shot_motion.values[start:stop])
+            start = 0
+            for raw in stream.chunks(step):  # to the file's end: a frame count that does not match is an error
+                window = raw.scaled(units_m)
                 translations = core.bind_local_translations(window.local_translations(), skeleton.offsets,
                                                             setup.bind_offsets, root_axes)
                 for frames, outputs in predict_poses(model, setup, window.local_rotations(), translations,
@@ -147,6 +151,7 @@ def infer(
                     if pending is not None:
                         advance(pending.result())  # the previous write's error, if any, surfaces here
                     pending = background.submit(write, slice(start + frames.start, start + frames.stop), outputs)
+                start += window.n_frames
             if pending is not None:
                 advance(pending.result())
     emit("predictions", out, frames=int(n_frames), vertices=int(n_vertices),

@@ -4,8 +4,9 @@ The maths, the frame alignment and the resampling are in `soma_cli.body.residual
 stores and the BVH, checks that they belong together, and writes the residuals store one time chunk at a time.
 
 Parallel work: consecutive chunks are grouped into tasks (`residual_frames`, on local worker processes or
-Dask workers). A task gets the motion frames its chunks need from the parent (the BVH is read once),
-reads its frames of the tracks store, writes its chunks of the output store itself and returns only the
+Dask workers). The parent reads only the BVH's header and where each frame line starts
+(`BvhStream.frame_index`, 16 bytes a frame); a task reads the motion frames its chunks need from the file
+and its frames of the tracks store, writes its chunks of the output store itself and returns only the
 |delta| histogram and the visible count: the chunks are distinct files, so tasks never write the same one,
 and the arrays do not travel back through the parent (or the scheduler). Each chunk is computed as a
 one-process run computes it, so the store is the same bit for bit whatever the number of workers.
@@ -14,7 +15,7 @@ one-process run computes it, so the store is the same bit for bit whatever the n
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Optional
 
@@ -63,7 +64,7 @@ def residuals(
         help="Frames per parallel task, rounded up to whole chunks. Default: enough chunks for about "
              f"{TASK_LANDMARK_FRAMES:,} landmark-frames (frames x landmarks)."),
     workers: Optional[int] = workers_option("tasks"),
-    scheduler: Optional[str] = scheduler_option("tasks", "the tracks store and the output folder"),
+    scheduler: Optional[str] = scheduler_option("tasks", "the tracks store, the motion and the output folder"),
     out: Optional[Path] = typer.Option(
         None, "--out", "-o", metavar="OUT.zarr", show_default=False,
         help="The residuals store to write. Default: the tracks store's name with .residuals.zarr "
@@ -94,14 +95,16 @@ def residuals(
     Parallel work. The frames are written `--chunk-frames` at a time; consecutive chunks are grouped into
     tasks (`--task-frames`) that run on local processes (`--workers`) or on a Dask cluster
     (`--scheduler`). Each task writes its own chunks of the output store, so on a cluster the output
-    folder must be shared (the same path on every worker), as the tracks store is (the motion and the
-    template are read here and sent with the tasks). The store is the same, bit for bit, whatever the
+    folder must be shared (the same path on every worker), as the tracks store and the motion are (each
+    task reads its own frames of both; the template is read here and sent with the tasks). Memory does not
+    grow with the length of the shot. The store is the same, bit for bit, whatever the
     number of workers.
     """
     import numpy as np
 
     from soma_cli.body import residuals as core
     from soma_cli.formats.bvh import bvh_units_to_metres
+    from soma_cli.formats.bvh_stream import open_bvh_stream
     from soma_cli.formats.manifest import default_output, emit, input_path
     from soma_cli.formats.store import create_store, open_store
     from soma_cli.runtime.parallel import (absolute, chunk_tasks, close_output, open_output, run_tasks,
@@ -129,27 +132,28 @@ def residuals(
         raise InputError(f"{source}: {n_landmarks} landmarks, but the canonical store {canonical_path} binds "
                          f"{len(p_bind)} ({len(p_bind) // 4} markers); give the tracks and template of one suit")
 
-    shot_motion = read_motion_on_bind_skeleton(motion, units_m, bvh_units, joint_names, parents, bind_offsets,
-                                               skeleton_tolerance, canonical_path)
-    skeleton = shot_motion.skeleton
+    # the motion stays on disk: its header is checked here, each task reads its own frames (frame_index)
+    stream = open_bvh_stream(motion)
+    skeleton = check_motion_on_bind_skeleton(stream.header, motion, units_m, bvh_units, joint_names, parents,
+                                             bind_offsets, skeleton_tolerance, canonical_path).skeleton
     root_axes = [k for k, axis in enumerate("XYZ") if f"{axis}position" in skeleton.channels[0]]
 
-    alignment = core.align_frames(n_track_frames, track_fps, shot_motion.n_frames, shot_motion.fps, offset)
+    alignment = core.align_frames(n_track_frames, track_fps, stream.n_frames, stream.fps, offset)
     if alignment.n_frames == 0:
-        raise InputError(f"{motion}: its {shot_motion.n_frames} frames at {shot_motion.fps:.6g} Hz with --offset "
+        raise InputError(f"{motion}: its {stream.n_frames} frames at {stream.fps:.6g} Hz with --offset "
                          f"{offset} do not overlap the {n_track_frames} track frames at {track_fps:.6g} Hz of {source}")
     if alignment.n_frames < n_track_frames:
         log.info(f"{source}: track frames {alignment.track_start}..{alignment.track_stop - 1} of "
                  f"{n_track_frames} have a motion pose; only they are written")
     if alignment.resampled:
-        log.info(f"{motion}: resampled from {shot_motion.fps:.6g} Hz to the tracks' {track_fps:.6g} Hz")
+        log.info(f"{motion}: resampled from {stream.fps:.6g} Hz to the tracks' {track_fps:.6g} Hz")
 
     rest_rotations = core.rest_local_rotations(parents, bind_world)
     shot_name = shot or _shot_name(track_store, source)
     n_frames, n_joints = alignment.n_frames, len(parents)
     attrs = {"fps": track_fps, "shot": shot_name, "joint_names": joint_names,
              "track_frames": [alignment.track_start, alignment.track_stop], "motion": str(motion),
-             "motion_fps": shot_motion.fps, "motion_offset": int(offset), "resampled": bool(alignment.resampled),
+             "motion_fps": stream.fps, "motion_offset": int(offset), "resampled": bool(alignment.resampled),
              "bvh_units_m": units_m, "n_landmarks": int(n_landmarks),
              "canonical_digest": template_digest(canonical)}
     histogram = np.zeros(core.HISTOGRAM_BINS, dtype=np.int64)
@@ -165,15 +169,17 @@ def residuals(
         writer.create_array("delta", (n_frames, n_landmarks, 3), chunks=(step, n_landmarks, 3))
         writer.create_array("mask", (n_frames, n_landmarks), chunks=(step, n_landmarks), fill_value=False)
         bind = BindPose(parents, bind_world, rest_rotations, p_bind, marker_weights, bind_offsets, root_axes)
+        frame_index = stream.frame_index()
         token = open_output(writer.partial)
         tasks = []
         for start, stop in chunk_tasks(n_frames, step, task_frames):
             positions = alignment.motion_positions[start:stop]
             first = int(math.floor(positions[0]))
-            last = min(int(math.ceil(positions[-1])) + 1, shot_motion.n_frames)
+            last = min(int(math.ceil(positions[-1])) + 1, stream.n_frames)
             tasks.append(ResidualTask(absolute(source), absolute(writer.partial), token, start, stop, step,
-                                      alignment.track_start, skeleton, shot_motion.frame_time, first,
-                                      shot_motion.values[first:last], positions, bind))
+                                      alignment.track_start, skeleton, stream.frame_time, first,
+                                      replace(stream, path=Path(absolute(stream.path))),
+                                      frame_index.range(first, last), units_m, positions, bind))
         with log.progress("residuals", total=n_frames, unit="frames") as advance:
             for index, (bins, counts, task_visible) in run_tasks(residual_frames, tasks, workers=workers,
                                                                  scheduler=scheduler_address(scheduler)):
@@ -213,8 +219,9 @@ class BindPose:
 class ResidualTask:
     """Residual frames [start, stop), chunk by chunk (`chunk_frames`, the output's chunk length; start is a
     multiple), from track frames track_start + start.. of the tracks store at `source`, into the store being
-    written at `output` (its partial path; by the run `token`). motion_values: the BVH frames first.. the task's positions
-    (motion frame positions of its residual frames, `align_frames`) reach."""
+    written at `output` (its partial path; by the run `token`). The task reads the BVH frames first.. that its
+    positions (motion frame positions of its residual frames, `align_frames`) reach: `motion_frames` of the
+    file behind `motion`, in file units (`units_m` metres each); `skeleton` is in metres."""
 
     source: str
     output: str
@@ -226,7 +233,9 @@ class ResidualTask:
     skeleton: object
     frame_time: float
     first: int
-    motion_values: object
+    motion: object
+    motion_frames: object
+    units_m: float
     positions: object
     bind: BindPose
 
@@ -247,6 +256,7 @@ def residual_frames(task: ResidualTask):
     track_store = open_store(task.source, "tracks")
     arrays = {name: output_array(task.output, name, task.token) for name in RESIDUAL_ARRAYS}
     bind = task.bind
+    motion_values = task.motion.read_range(task.motion_frames).scaled(task.units_m).values
     histogram = np.zeros(core.HISTOGRAM_BINS, dtype=np.int64)
     visible = 0
     for start in range(task.start, task.stop, task.chunk_frames):
@@ -255,8 +265,8 @@ def residual_frames(task: ResidualTask):
         # the chunk's window of motion frames, as a one-process run cuts it (the task's values end where the
         # last chunk's window ends: at the BVH's last frame or before)
         first = int(math.floor(positions[0]))
-        last = min(int(math.ceil(positions[-1])) + 1, task.first + len(task.motion_values))
-        window = Motion(task.skeleton, task.frame_time, task.motion_values[first - task.first:last - task.first])
+        last = min(int(math.ceil(positions[-1])) + 1, task.first + len(motion_values))
+        window = Motion(task.skeleton, task.frame_time, motion_values[first - task.first:last - task.first])
         rotations, translations = core.sample_motion(window.local_rotations(), window.local_translations(),
                                                      positions - first)
         translations = core.bind_local_translations(translations, task.skeleton.offsets, bind.bind_offsets,
@@ -295,21 +305,12 @@ def _shot_name(store, source: Path) -> str:
     return Path(str(source).rstrip("/")).name.split(".")[0] or "shot"
 
 
-def read_motion_on_bind_skeleton(motion: Path, units_m: float, bvh_units: str, joint_names, parents, bind_offsets,
-                                 tolerance: float, canonical_path: Path):
-    """Read a BVH motion in metres and check that it is on the bind skeleton (names, parents, count, OFFSETs
-    within `tolerance`, the root's position-channel axes excepted): InputError naming the first mismatch,
-    with a --bvh-units hint when another unit would match. Shared by soma residuals and soma infer."""
-    from soma_cli.formats.bvh import read_bvh
-
-    return check_motion_on_bind_skeleton(read_bvh(motion), motion, units_m, bvh_units, joint_names, parents,
-                                         bind_offsets, tolerance, canonical_path)
-
-
 def check_motion_on_bind_skeleton(shot_motion, motion: Path, units_m: float, bvh_units: str, joint_names, parents,
                                   bind_offsets, tolerance: float, canonical_path: Path):
-    """`read_motion_on_bind_skeleton` for a motion already read (in file units; its frames may be none, as
-    for the header of a streamed file) -> the motion in metres."""
+    """Check that a BVH motion (in file units; its frames may be none, as for the header of a streamed file) is
+    on the bind skeleton (names, parents, count, OFFSETs within `tolerance`, the root's position-channel axes
+    excepted) -> the motion in metres. InputError naming the first mismatch, with a --bvh-units hint when
+    another unit would match. Shared by soma residuals, infer and export."""
     from soma_cli.body import residuals as core
 
     raw_offsets = shot_motion.skeleton.offsets

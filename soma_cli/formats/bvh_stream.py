@@ -4,6 +4,8 @@
 skeleton, the conventions and the error messages are those of `read_bvh`) and remembers where the frame
 lines start; `BvhStream.chunks(n)` then yields `Motion`s of up to n frames in file order, each frame line
 checked as `read_bvh` checks it (count of values, numbers, finite), errors naming the file and line.
+For work split into tasks, `BvhStream.frame_index()` finds where every frame line starts (one pass, nothing
+parsed) and `read_range` reads any range of frames from it (a worker reads its own).
 A mismatch between the frame count of the header and the frame lines is found when the stream reaches
 it: a reader has then consumed the frames before it, so a command writing outputs must write them
 atomically (as every soma command does).
@@ -78,6 +80,46 @@ class BvhStream:
             raise InputError(f"{self.path}:{line_index + 1}: the file has {seen} frame lines but 'Frames: "
                              f"{self.n_frames}' says {self.n_frames}; is it truncated?")
 
+    def frame_index(self) -> "FrameIndex":
+        """One pass over the frame lines (nothing parsed) -> where each frame line starts, so that tasks can
+        read their own frame ranges (`read_range`). Checks the count of frame lines against the header's
+        'Frames:' (and NUL bytes) as `chunks` does."""
+        offsets = np.empty(self.n_frames + 1, dtype=np.int64)
+        lines = np.empty(self.n_frames, dtype=np.int64)
+        seen = 0
+        line_index = self.first_data_line - 1
+        with open(self.path, "rb") as stream:
+            stream.seek(self.data_offset)
+            position = self.data_offset
+            for raw in stream:
+                line_index += 1
+                if b"\x00" in raw:
+                    raise InputError(f"{self.path}:{line_index + 1}: binary data (NUL byte) in what should be a "
+                                     "BVH text file")
+                if raw.strip():
+                    if seen == self.n_frames:
+                        raise InputError(f"{self.path}:{line_index + 1}: more frame lines than 'Frames: "
+                                         f"{self.n_frames}' says; fix the count or remove them")
+                    offsets[seen], lines[seen] = position, line_index
+                    seen += 1
+                position += len(raw)
+        if seen != self.n_frames:
+            raise InputError(f"{self.path}:{line_index + 1}: the file has {seen} frame lines but 'Frames: "
+                             f"{self.n_frames}' says {self.n_frames}; is it truncated?")
+        offsets[seen] = position
+        return FrameIndex(offsets, lines)
+
+    def read_range(self, frames: "FrameRange") -> bvh.Motion:
+        """The frames of `frames` (a `FrameIndex.range`): a Motion in file units and degrees, each line checked
+        as `chunks` checks it."""
+        with open(self.path, "rb") as stream:
+            stream.seek(frames.start_byte)
+            raw = stream.read(frames.stop_byte - frames.start_byte)
+        lines = raw.decode("latin-1").replace("\r\n", "\n").split("\n")
+        if lines and not lines[-1]:
+            lines.pop()
+        return self._motion(lines, frames.first_line, frames.n_frames, self.skeleton.n_channels, frames.first_frame)
+
     def _motion(self, lines: list[str], first_index: int, count: int, n_channels: int, before: int) -> bvh.Motion:
         values = bvh._fast_values(lines, n_channels)
         if values is None or values.shape[0] != count or not np.all(np.isfinite(values)):
@@ -88,6 +130,34 @@ class BvhStream:
 
             values = bvh._checked_values(lines, first_index, count, n_channels, error)
         return bvh.Motion(self.skeleton, self.frame_time, values)
+
+
+@dataclass(frozen=True)
+class FrameRange:
+    """Frames [first_frame, first_frame + n_frames) of a BVH file: bytes [start_byte, stop_byte), the first
+    frame on 0-based line first_line. Small and picklable: what a worker needs to read them."""
+
+    start_byte: int
+    stop_byte: int
+    first_line: int
+    first_frame: int
+    n_frames: int
+
+
+@dataclass(frozen=True)
+class FrameIndex:
+    """offsets (n_frames + 1,) int64: the byte offset where each frame line starts (the last: the end of the
+    file); lines (n_frames,) int64: each frame's 0-based line index (for error messages). 16 bytes a frame."""
+
+    offsets: np.ndarray
+    lines: np.ndarray
+
+    def range(self, first: int, stop: int) -> FrameRange:
+        """Frames [first, stop) (0 <= first < stop <= n_frames)."""
+        if not 0 <= first < stop <= len(self.lines):
+            raise ValueError(f"frames [{first}, {stop}) are not in [0, {len(self.lines)})")
+        return FrameRange(int(self.offsets[first]), int(self.offsets[stop]), int(self.lines[first]), int(first),
+                          int(stop - first))
 
 
 def open_bvh_stream(path) -> BvhStream:
