@@ -17,6 +17,7 @@ from typer import exceptions as typer_exceptions
 from soma_cli import __version__
 from soma_cli.errors import EXIT_COMPUTE, EXIT_INPUT, EXIT_INTERRUPTED, SomaError
 from soma_cli.runtime import log
+from soma_cli.runtime.memory import limit_malloc_arenas
 
 # (subcommand, module under soma_cli.commands, function). Order is the order of `soma --help`.
 COMMANDS: list[tuple[str, str, str]] = [
@@ -76,6 +77,7 @@ for _name, _module, _func in COMMANDS:
 def main(argv: list[str] | None = None) -> None:
     """Run the CLI and exit with soma's exit codes (0 ok, 1 compute failure, 2 bad input, 130 interrupted)."""
     args = sys.argv[1:] if argv is None else argv
+    limit_malloc_arenas()  # before zarr's threads start: see soma_cli.runtime.memory
     debug = "--debug" in args or os.environ.get("SOMA_DEBUG") == "1"
     command = typer.main.get_command(app)
     try:

@@ -607,6 +607,28 @@ def test_openpose_empty_person_is_a_frame_without_keypoints(imported):
 # --- the parallel runtime --------------------------------------------------------------------------
 
 
+def _opencv_threads(_task):
+    import cv2
+
+    return cv2.getNumThreads()
+
+
+def test_one_worker_runs_opencv_on_one_thread_and_restores_it():
+    import cv2
+
+    from soma_cli.runtime.parallel import run_tasks
+
+    before = cv2.getNumThreads()
+    assert before > 1 or (os.cpu_count() or 1) == 1
+    assert dict(run_tasks(_opencv_threads, [0, 1], workers=1)) == {0: 1, 1: 1}  # --workers 1: one core's work
+    assert cv2.getNumThreads() == before
+    assert dict(run_tasks(_opencv_threads, [0])) == {0: before}  # no --workers, one task: OpenCV's threads
+    generator = run_tasks(_opencv_threads, [0, 1, 2], workers=1)
+    next(generator)
+    generator.close()  # abandoned mid-way (an error in the caller, Ctrl-C): restored too
+    assert cv2.getNumThreads() == before
+
+
 def test_run_tasks_local_pool_and_errors():
     from soma_cli.runtime.parallel import default_workers, run_tasks
 

@@ -17,7 +17,8 @@ def workers_option(tasks: str = "tasks"):
     return typer.Option(
         None, "--workers", "-j", metavar="N", min=1, show_default=False,
         help=f"Local worker processes, each working on one of the {tasks} at a time. Default: "
-             f"{DEFAULT_WORKERS_RULE.replace('tasks', tasks)}. 1 runs in this process. Ignored with --scheduler.")
+             f"{DEFAULT_WORKERS_RULE.replace('tasks', tasks)}. 1 runs in this process, OpenCV on one thread "
+             "(N workers: N cores). Ignored with --scheduler.")
 
 
 def scheduler_option(tasks: str = "tasks", paths: str = "the inputs"):

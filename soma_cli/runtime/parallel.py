@@ -5,7 +5,10 @@ yields `(index, result)` as tasks finish (in any order; the caller puts results 
 `function` must be a module-level function and tasks and results picklable: they travel to other
 processes (or machines) and back.
 
-- workers == 1 and no scheduler: in this process, in order (no pickling, OpenCV keeps its threads).
+- workers == 1 and no scheduler: in this process, in order (no pickling), with OpenCV on one thread
+  (`one_opencv_thread`): one worker is one core's work, as each pool worker is, so that `--workers N` means
+  N cores (measured on detect: one process with OpenCV's own threads used 1.7 cores for 1.3x the speed of one
+  thread; two worker processes give 1.9x). With workers None and a single task, OpenCV keeps its threads.
 - Local (the default): a pool of `workers` processes started with the *spawn* method. Fork is not
   used: a process forked after OpenCV (or torch) started its thread pool can deadlock in the child.
   Workers ignore Ctrl-C (the parent stops them), and run one thread each (`limit_threads`) since
@@ -32,8 +35,10 @@ Paths in tasks are absolute (`absolute`): a cluster's workers run in folders of 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
+import sys
 from collections.abc import Callable, Iterator, Sequence
 
 from soma_cli.errors import InputError
@@ -136,8 +141,6 @@ def limit_threads() -> None:
     global _threads_limited
     if _threads_limited:
         return
-    import sys
-
     for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM"):
         os.environ[variable] = "1"
     cv2 = sys.modules.get("cv2")
@@ -149,8 +152,33 @@ def limit_threads() -> None:
     _threads_limited = True
 
 
+@contextlib.contextmanager
+def one_opencv_thread():
+    """OpenCV on one thread in this process for the block (imported before or during it), its thread count
+    restored after (an OpenCV first imported in the block gets its default)."""
+    saved = os.environ.get("OPENCV_FOR_THREADS_NUM")
+    cv2 = sys.modules.get("cv2")
+    before = cv2.getNumThreads() if cv2 is not None else -1  # -1: OpenCV's default
+    os.environ["OPENCV_FOR_THREADS_NUM"] = "1"  # read when cv2 is imported
+    if cv2 is not None:
+        cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        if saved is None:
+            os.environ.pop("OPENCV_FOR_THREADS_NUM", None)
+        else:
+            os.environ["OPENCV_FOR_THREADS_NUM"] = saved
+        cv2 = sys.modules.get("cv2")
+        if cv2 is not None:
+            cv2.setNumThreads(before)
+
+
 def _init_local_worker() -> None:
+    from soma_cli.runtime.memory import limit_malloc_arenas
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    limit_malloc_arenas()
     limit_threads()
 
 
@@ -183,8 +211,9 @@ def run_tasks(function: Callable, tasks: Sequence, *, workers: int | None = None
         raise ValueError(f"workers must be >= 1, got {workers}")
     count = min(count, len(tasks))
     if count == 1:
-        for index, task in enumerate(tasks):
-            yield index, function(task)
+        with one_opencv_thread() if workers is not None else contextlib.nullcontext():
+            for index, task in enumerate(tasks):
+                yield index, function(task)
         return
     yield from _run_local(function, tasks, count)
 
