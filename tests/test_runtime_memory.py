@@ -12,7 +12,7 @@ from conftest import REPO
 SCRIPT = textwrap.dedent("""
     import ctypes, sys, threading
     from soma_cli.runtime.memory import limit_malloc_arenas
-    capped = limit_malloc_arenas() if sys.argv[1] == "cap" else False
+    capped = limit_malloc_arenas(2) if sys.argv[1] == "cap" else False
     libc = ctypes.CDLL("libc.so.6")
     libc.malloc.restype = ctypes.c_void_p
     libc.free.argtypes = [ctypes.c_void_p]
@@ -38,12 +38,12 @@ def _run(mode: str, env: dict) -> tuple[str, int]:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt and malloc_stats")
-def test_arena_cap_makes_threads_share_one_arena():
+def test_arena_cap_makes_threads_share_the_arenas():
     env = {k: v for k, v in os.environ.items() if k != "MALLOC_ARENA_MAX"}
     capped, arenas = _run("cap", env)
-    assert (capped, arenas) == ("True", 1)
+    assert capped == "True" and arenas <= 2
     free, arenas = _run("free", env)
-    assert free == "False" and arenas > 1  # without the cap the 8 threads spread over several arenas
-    env["MALLOC_ARENA_MAX"] = "3"
+    assert free == "False" and arenas > 2  # without the cap the 8 threads spread over more arenas
+    env["MALLOC_ARENA_MAX"] = "1"
     kept, arenas = _run("cap", env)
-    assert kept == "False" and 1 < arenas <= 3  # the user's own setting is left alone
+    assert (kept, arenas) == ("False", 1)  # the user's own setting is left alone
