@@ -149,16 +149,6 @@ def store_sizes(subject: Path) -> Sizes:
     return Sizes(frames, counts["cameras"], counts["landmarks"], counts["vertices"])
 
 
-def reconstructed_points(tracks: Path) -> int:
-    from soma_cli.formats.store import open_store
-
-    views = open_store(tracks, "tracks")["n_views"]
-    total = 0
-    for start in range(0, views.shape[0], 1024):
-        total += int(np.count_nonzero(np.asarray(views[start:start + 1024]) >= 2))
-    return total
-
-
 # --------------------------------------------------------------------------------------------- fixtures
 
 def make_recordings(work: Path, preset: str, minutes: list[float], result: StageResult | None) -> dict:
@@ -254,8 +244,6 @@ def run_stage(name: str, result: StageResult, label: str, workers: int, work: Pa
     result.runs[(label, workers)] = run
     print(f"  {name} {label} -j {workers}: {run.seconds:.1f} s, peak {run.peak_tree_bytes / 2**30:.2f} GiB "
           f"(largest process {run.peak_single_bytes / 2**30:.2f} GiB)", file=sys.stderr)
-    if name == "triangulate":
-        result.work[label] = reconstructed_points(tracks)
 
 
 # ------------------------------------------------------------------------------------------------- table
@@ -423,18 +411,6 @@ def main(argv=None) -> int:
             continue
         for label, w in plan:
             run_stage(name, r, label, w, work, subjects[label], canonical, train_options=args.train_options.split())
-    # the triangulate extrapolation counts points too (same reconstructed fraction at the studio's size)
-    tri = results["triangulate"]
-    if args.report_only:
-        for label in labels:
-            tracks = work / f"{label.replace(' ', '')}.tracks.zarr"
-            if tracks.exists():
-                tri.work[label] = reconstructed_points(tracks)
-    if long in tri.work and short in tri.work:
-        fraction = tri.work[long] / (sizes[long].frames * sizes[long].landmarks)
-        tri.scale_work = {short: tri.work[short], long: tri.work[long],
-                          "target": TARGET_FRAMES * TARGET_LANDMARKS * fraction}
-
     # runs of stages measured by an earlier invocation on the same work folder (e.g. --stages synth first)
     saved_path = work / "runs.json"
     saved = json.loads(saved_path.read_text()) if saved_path.is_file() else {}
@@ -446,6 +422,16 @@ def main(argv=None) -> int:
     saved.update({name: {f"{label}|{w}": run.__dict__ for (label, w), run in r.runs.items()}
                   for name, r in results.items() if r.runs and name in stages})
     saved_path.write_text(json.dumps(saved))
+    # triangulate's work is the points it made, from its manifest line (runs loaded from runs.json too); the
+    # extrapolation assumes the same reconstructed fraction at the studio's size
+    tri = results["triangulate"]
+    for (label, w), run in tri.runs.items():
+        if w == 1 and run.stdout.strip():
+            tri.work[label] = int(json.loads(run.stdout.strip().splitlines()[-1])["reconstructed"])
+    if (long, 1) in tri.runs and (short, 1) in tri.runs:
+        fraction = tri.work[long] / (sizes[long].frames * sizes[long].landmarks)
+        tri.scale_work = {short: tri.work[short], long: tri.work[long],
+                          "target": TARGET_FRAMES * TARGET_LANDMARKS * fraction}
     shown = [s for s in STAGES if results[s].runs]
     text, flagged = table([results[s] for s in shown], short, long, workers)
     s_short, s_long = sizes[short], sizes[long]
