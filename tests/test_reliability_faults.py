@@ -60,12 +60,17 @@ def wait_for(condition, process, timeout: float = 300.0) -> float | None:
     raise AssertionError("the command neither began writing nor ended")
 
 
-def reference_run(args, writing, log: Path) -> float:
-    """An uninterrupted run -> how long it wrote (from `writing()` first holding to the process's end)."""
+def reference_run(args, writing, complete, log: Path) -> float:
+    """An uninterrupted run -> how long it wrote: from `writing()` first holding to `complete()` (the output in
+    place). Not to the process's end: the exit (torch's teardown) takes a varying part of a second, and
+    kills drawn in it would find the output finished."""
     process = start(args, log)
     began = wait_for(writing, process)
+    ended = wait_for(complete, process) if began is not None else None
     assert process.wait(timeout=600) == 0, log.read_text()[-2000:]
-    return max(time.monotonic() - began, 0.05) if began is not None else 0.05
+    if ended is None:  # the output appeared between two polls of the process's end
+        ended = time.monotonic()
+    return max(ended - began, 0.05) if began is not None else 0.05
 
 
 def kill_while_writing(args, writing, delay: float, log: Path) -> bool:
@@ -142,7 +147,8 @@ def inject(what: str, command, tmp_path: Path, *, resume: bool, model: bool = Fa
     rng = random.Random(SEED)
     ref_out = tmp_path / "reference" / "out.zarr"
     ref_out.parent.mkdir()
-    window = reference_run(command(ref_out), writing_of(ref_out, model), tmp_path / "reference.log")
+    window = reference_run(command(ref_out), writing_of(ref_out, model), lambda: finished(ref_out, model),
+                           tmp_path / "reference.log")
     reference = model_tensors(ref_out) if model else R.store_arrays(ref_out)
     outs = [tmp_path / f"kill{k}" / "out.zarr" for k in range(kills)]
     delays = [rng.uniform(0.0, window) for _ in outs]
