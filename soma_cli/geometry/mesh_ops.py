@@ -118,15 +118,7 @@ def prism_volume(outer, inner):
     The volume is positive when the inner triangle lies beneath the outer one, against the outer
     triangle's normal (counter-clockwise corners seen from outside): an inverted (crossed) prism is negative.
     """
-    x1, x2, x3 = outer[..., 0, :], outer[..., 1, :], outer[..., 2, :]
-    x4, x5, x6 = inner[..., 0, :], inner[..., 1, :], inner[..., 2, :]
-    d_xi = (x1 - x4 + x2 - x5 + x3 - x6) / 3.0  # dx/dxi at alpha = beta = 1/3
-    total = 0.0
-    for xi in _GL_XI:
-        d_alpha = xi * (x1 - x3) + (1.0 - xi) * (x4 - x6)
-        d_beta = xi * (x2 - x3) + (1.0 - xi) * (x5 - x6)
-        total = total + (_cross(d_alpha, d_beta) * d_xi).sum(-1)
-    return total / 4.0
+    return _gauss_legendre_volume([[layer[..., k, c] for c in range(3)] for layer in (outer, inner) for k in range(3)])
 
 
 def layer_prism_volumes(outer_vertices, inner_vertices, faces):
@@ -137,11 +129,15 @@ def layer_prism_volumes(outer_vertices, inner_vertices, faces):
     if _is_torch(outer_vertices):
         return prism_volume(outer_vertices[..., faces, :], inner_vertices[..., faces, :])
     faces = np.asarray(faces, dtype=np.int64)
-    # x[k][c]: coordinate c of prism corner k (0-2 outer, 3-5 inner) of every face, (..., F) each
-    x = [[np.take(layer[..., c], faces[:, k], axis=-1) for c in range(3)]
-         for layer in (np.asarray(outer_vertices), np.asarray(inner_vertices)) for k in range(3)]
+    return _gauss_legendre_volume([[np.take(layer[..., c], faces[:, k], axis=-1) for c in range(3)]
+                                   for layer in (np.asarray(outer_vertices), np.asarray(inner_vertices))
+                                   for k in range(3)])
+
+
+def _gauss_legendre_volume(x):
+    """`prism_volume`'s rule on x[k][c], coordinate c of prism corner k (0-2 outer, 3-5 inner), each (..., F)."""
     x1, x2, x3, x4, x5, x6 = x
-    d_xi = [(x1[c] + x2[c] + x3[c] - x4[c] - x5[c] - x6[c]) / 3.0 for c in range(3)]
+    d_xi = [(x1[c] + x2[c] + x3[c] - x4[c] - x5[c] - x6[c]) / 3.0 for c in range(3)]  # dx/dxi at a = b = 1/3
     total = 0.0
     for xi in _GL_XI:
         a = [xi * (x1[c] - x3[c]) + (1.0 - xi) * (x4[c] - x6[c]) for c in range(3)]
