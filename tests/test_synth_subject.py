@@ -117,13 +117,15 @@ def test_rendered_markers_are_detectable(tiny_subject):
 
 
 def test_lbs_difficulty_is_realistic(tiny_subject):
-    """LBS of the bind markers driven by the shot's motion.bvh, scored against the true marker positions
-    (the realism criterion; on tiny the numbers are printed, benchmarks/synth_demo.py checks the demo)."""
+    """LBS of the bind markers driven by the shot's motion.bvh, scored against the true marker positions:
+    the realism criterion of the synth issue (mean 8-20 mm, P90 18-35 mm; the paper's LBS row 13.1 / 26.0 mm)
+    holds on tiny as on the demo (benchmarks/synth_demo.py)."""
     from soma_cli.evaluation.synthetic import lbs_marker_errors
 
     e = lbs_marker_errors(tiny_subject) * 1000
-    print(f"LBS vs truth: mean {e.mean():.1f} mm, median {np.median(e):.1f} mm, P90 {np.percentile(e, 90):.1f} mm")
-    assert 3 < e.mean() < 40
+    mean, p90 = e.mean(), np.percentile(e, 90)
+    print(f"LBS vs truth: mean {mean:.1f} mm, median {np.median(e):.1f} mm, P90 {p90:.1f} mm")
+    assert 8.0 <= mean <= 20.0 and 18.0 <= p90 <= 35.0, (mean, p90)
 
 
 def test_bad_preset_and_existing_folder(tmp_path):

@@ -22,34 +22,43 @@ Muscle layer (numbered as in `build_tissue` / `true_displacements`):
    Spine1). At the bind pose theta = 0 and nothing moves; the load factor (light vs heavy round) scales
    every bulge and is not a function of pose. a_m = L tanh(w / L) with L the pattern's `safe_amplitude`
    (inf on a fine mesh: a_m = w), so no pose and no load inverts a prism.
-   d_musc(t) = sum_m a_m(t) P_m, its inward normal part saturated at `INWARD_LIMIT` of the local muscle
-   thickness (`saturate_inward`).
+   d_musc(t) = sum_m a_m(t) P_m (its inward normal part is saturated after step 4).
 Skin:
 3. The skin carries the fat with it, d_skin = d_musc, and the fat is squeezed in the crease of a bending
    joint: for each joint of `CREASE_JOINTS` with its child bone e (unit, bind pose) and local rotation R,
    the crease side is c = the part of R e - e across e; a skin vertex at along-bone distance x from the
    joint with offset normal n moves inward along -n by
    FAT_COMPRESSION x fat x min(1, sum over joints of g(theta / full angle) exp(-(x / width)^2) max(0, n.c)^2),
-   at most FAT_COMPRESSION of the fat: the skin never reaches the muscle layer.
+   at most FAT_COMPRESSION of the fat.
 Flesh that is not LBS:
 4. (with `transforms`) Real flesh neither shrinks around a bent or twisted joint as linear blend skinning
    does (the candy wrapper) nor follows a joint only where a rigger's weights say: it responds over a
    broader region. The true skin and muscle layers are posed by dual-quaternion skinning with flesh
-   weights w' = the skinning weights diffused over the mesh (`FLESH_WEIGHT_DIFFUSION` steps of
+   weights w' = the skinning weights diffused over the mesh (`flesh_diffusion_steps` steps of
    w <- (w + mean of the neighbours' w) / 2, rows renormalised); in canonical space that is the per-vertex
-   correction (sum_j w_j R_j)^-1 (DQS_w'(v) - LBS_w(v)) (body.lbs.inverse_residual), added to d_skin (skin
-   vertices) and d_musc (muscle-layer vertices), its length saturated at `FLESH_LIMIT_M`. It is a function
-   of pose only and spans every joint: the pose correctives that the template's LBS lacks.
+   correction (sum_j w_j R_j)^-1 (DQS_w'(v) - LBS_w(v)) (body.lbs.inverse_residual), its length saturated
+   at `FLESH_LIMIT_M`, c_skin at the skin's vertices and c_musc at the muscle layer's. It is a function of
+   pose only and spans every joint: the pose correctives that the template's LBS lacks.
+Layers that never cross (`saturate_inward`):
+   d_musc <- sat(d_musc + c_musc; `INWARD_LIMIT` x muscle thickness) and
+   d_skin = d_musc + sat(-squeeze n + c_skin - c_musc; `FAT_INWARD_LIMIT` x fat), sat(d; c) saturating the
+   inward normal part d.n < 0 smoothly at -c (c tanh): the muscle layer never reaches the bone layer along
+   its normal, the skin never reaches the muscle layer, and the skin rides on the muscle layer beneath it.
+   (Tangential shear is not bounded: at large bends some thin prisms of the posed truth shear past flat,
+   measured on the demo's curls and squats: ~9% of the muscle -> bone prisms and 0.2% of the skin ->
+   muscle prisms of a frame have a tetrahedron of their split <= 0, mostly on the hands, the head, the
+   shoulders and the spine.)
 Individual muscles:
 5. Every muscle vertex is bound to its closest muscle-layer triangle (anatomy.binding.bind_muscle_vertices,
    as the paper's supplementary and the `bind` command do) and follows the layer's field there
    (transfer_muscle_displacement).
 
 Calibration (defaults): at full flexion and load 1 the biceps belly rises ~15 mm, the quadriceps ~15 mm,
-glutes, hamstrings and calves ~12 mm; the diffused
-dual-quaternion flesh adds the broad pose correctives. On the demo subject LBS of the bind layers under the
-mocap BVH is then off by 7.2 mm on average and 17.2 mm at the 90th percentile (the paper's real captures:
-13.1 / 26.0 mm), three quarters of it soft tissue the model can learn, the rest mocap pose error.
+glutes, hamstrings and calves ~12 mm; the diffused dual-quaternion flesh adds the broad pose correctives.
+On the demo subject LBS of the bind markers under the mocap BVH is then off by 10.4 mm on average and
+25.2 mm at the 90th percentile (the paper's real captures: 13.1 / 26.0 mm); the mocap pose error alone
+gives 3.0 / 5.6 mm, the bulges and the squeezed fat without step 4 3.1 / 5.7 mm (they move few markers,
+and those only in the frames of a deep bend): the rest is step 4, soft tissue the model can learn.
 """
 
 from __future__ import annotations
@@ -86,11 +95,14 @@ FLESH_LIMIT_M = 0.04
 """Step 4's correction saturates smoothly at this length (|c| -> L tanh(|c| / L)): where the diffused weights
 mix distant bones (fingers, a deep squat's knee) flesh still moves at most ~4 cm off the skinned skin."""
 
-FLESH_WEIGHT_DIFFUSION = 60
-"""Diffusion steps from the skinning weights to the true flesh weights (step 4). Measured at the tracked
-markers of the demo subject (6,000 vertices): the whole field moves them 2.8-5.2 mm on average and 11-15 mm
-at the 90th percentile in curls and squats; plain dual quaternions (0 steps) 1.3-2 / 5-7 mm; 30 steps
-3-4.5 / 12-14 mm from step 4 alone."""
+FLESH_DIFFUSION_LENGTH_M = 0.257
+"""How far the true flesh weights spread from the skinning weights (step 4): the diffusion runs
+round((FLESH_DIFFUSION_LENGTH_M / mean edge length)^2) steps (`flesh_diffusion_steps`), so a random walk of
+those steps covers about this distance on any mesh resolution (200 steps on the demo body's 6,000 vertices,
+70 on the tiny preset's 2,500, 600 on the full body). Measured on the demo subject (its curls and squats,
+LBS of the bind markers under the mocap BVH against the truth): 0 steps (plain dual quaternions)
+3.2 / 6 mm mean / P90, 60 steps 6.7 / 15.8 mm, 150 steps 9.3 / 22.6 mm, 200 steps 10.4 / 25.2 mm (the
+paper's real captures: 13.1 / 26.0 mm)."""
 
 TANGENTIAL_RATIO = 0.4
 FAT_COMPRESSION = 0.4
@@ -106,6 +118,9 @@ QUALITY_FADE = 0.3
 INWARD_LIMIT = 0.5
 """The muscle layer moves inward by at most this fraction of the local muscle thickness (a smooth tanh
 saturation), so the layer never reaches the bone."""
+FAT_INWARD_LIMIT = 0.6
+"""The skin moves inward relative to the muscle layer by at most this fraction of the local fat (a smooth tanh
+saturation, after the crease squeeze and the flesh correctives): the skin never reaches the muscle layer."""
 
 
 @dataclass(frozen=True)
@@ -245,13 +260,14 @@ def prism_quality(layers) -> np.ndarray:
     return out
 
 
-def saturate_inward(d_musc: np.ndarray, normals: np.ndarray, muscle_thickness: np.ndarray) -> np.ndarray:
-    """(T, N, 3) displacements with their inward normal part d.n < 0 saturated smoothly at `INWARD_LIMIT`
-    of the muscle thickness h: d.n -> -c tanh(-d.n / c), c = INWARD_LIMIT h (module docstring, step 2)."""
-    inward = np.einsum("tnk,nk->tn", d_musc, normals)
-    limit = np.maximum(INWARD_LIMIT * muscle_thickness, 1e-12)
+def saturate_inward(d: np.ndarray, normals: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """(T, N, 3) displacements with their inward normal part d.n < 0 saturated smoothly at limit (N,) metres:
+    d.n -> -c tanh(-d.n / c), c = limit (module docstring, steps 2-4); the tangential and outward parts are
+    kept."""
+    inward = np.einsum("tnk,nk->tn", d, normals)
+    limit = np.maximum(limit, 1e-12)
     saturated = np.where(inward < 0, -limit * np.tanh(-inward / limit), inward)
-    return d_musc + (saturated - inward)[..., None] * normals[None]
+    return d + (saturated - inward)[..., None] * normals[None]
 
 
 def safe_amplitude(pattern, layers, fat_compression: float, search: float) -> float:
@@ -269,7 +285,7 @@ def safe_amplitude(pattern, layers, fat_compression: float, search: float) -> fl
     def valid(amplitude):
         move = np.zeros_like(layers.muscle)
         move[region] = amplitude * unit
-        move = saturate_inward(move[None], layers.normals, layers.muscle_thickness)[0]
+        move = saturate_inward(move[None], layers.normals, INWARD_LIMIT * layers.muscle_thickness)[0]
         muscle = layers.muscle + move
         return (tetra_volumes(squeezed + move, muscle, around).min() > 0
                 and tetra_volumes(muscle, layers.bone, around).min() > 0)
@@ -334,7 +350,19 @@ def build_tissue(body, layers, muscles, parameters: TissueParameters | None = No
                   muscle_thickness=layers.muscle_thickness, normals=layers.normals, binding=(face, bary),
                   muscle_offsets=offsets, skin_rest=np.asarray(layers.skin), muscle_rest=np.asarray(layers.muscle),
                   weights=np.asarray(body.weights),
-                  flesh_weights=diffused_weights(body.weights, layers.faces, FLESH_WEIGHT_DIFFUSION))
+                  flesh_weights=diffused_weights(body.weights, layers.faces,
+                                                  flesh_diffusion_steps(layers.skin, layers.faces)))
+
+
+def flesh_diffusion_steps(vertices, faces) -> int:
+    """Diffusion steps of the flesh weights on a mesh (vertices (N, 3), faces (F, 3)):
+    round((`FLESH_DIFFUSION_LENGTH_M` / mean edge length)^2)."""
+    from soma_cli.geometry.mesh_ops import unique_edges
+
+    vertices = np.asarray(vertices, dtype=np.float64)
+    edges = unique_edges(np.asarray(faces, dtype=np.int64))
+    mean_edge = float(np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1).mean())
+    return int(round((FLESH_DIFFUSION_LENGTH_M / mean_edge) ** 2))
 
 
 def diffused_weights(weights, faces, steps: int) -> np.ndarray:
@@ -385,8 +413,6 @@ def true_displacements(tissue: Tissue, local_rotations, load=1.0, transforms=Non
         activation[:, k] = limit * np.tanh(wanted / limit) if np.isfinite(limit) else wanted
         d_musc[:, region] += activation[:, k, None, None] * pattern
 
-    d_musc = saturate_inward(d_musc, tissue.normals, tissue.muscle_thickness)
-
     squeeze = np.zeros((n_frames, tissue.n_vertices))
     for j, e, full, near, along, width, normals in tissue.creases:
         bend = rotations[:, j] @ e - e  # (T, 3)
@@ -397,21 +423,23 @@ def true_displacements(tissue: Tissue, local_rotations, load=1.0, transforms=Non
         squeeze[:, near] += np.exp(-(along / width) ** 2)[None] * facing * smoothstep(angles[:, j] / full)[:, None]
     # overlapping creases never squeeze more than FAT_COMPRESSION of the fat
     squeeze = np.minimum(squeeze, 1.0) * (tissue.fat_compression * tissue.fat)[None]
-    d_skin = d_musc - squeeze[..., None] * tissue.normals[None]
+    fat_move = -squeeze[..., None] * tissue.normals[None]  # the skin's motion relative to the muscle layer
     if transforms is not None:
         from soma_cli.body.lbs import dual_quaternion_skinning, inverse_residual
 
-        for layer, rest in (("skin", tissue.skin_rest), ("muscle", tissue.muscle_rest)):
+        corrections = []
+        for rest in (tissue.skin_rest, tissue.muscle_rest):
             flesh = dual_quaternion_skinning(rest, tissue.flesh_weights, transforms)
             correction = inverse_residual(flesh, rest, tissue.weights, transforms)
             # a blend too degenerate to invert (never on a body pose) keeps the LBS flesh
             correction = np.nan_to_num(correction)
             size = np.linalg.norm(correction, axis=-1, keepdims=True)
-            correction *= FLESH_LIMIT_M * np.tanh(size / FLESH_LIMIT_M) / np.maximum(size, 1e-12)
-            if layer == "skin":
-                d_skin = d_skin + correction
-            else:
-                d_musc = d_musc + correction
+            corrections.append(correction * FLESH_LIMIT_M * np.tanh(size / FLESH_LIMIT_M) / np.maximum(size, 1e-12))
+        d_musc = d_musc + corrections[1]
+        fat_move = fat_move + (corrections[0] - corrections[1])
+
+    d_musc = saturate_inward(d_musc, tissue.normals, INWARD_LIMIT * tissue.muscle_thickness)
+    d_skin = d_musc + saturate_inward(fat_move, tissue.normals, FAT_INWARD_LIMIT * tissue.fat)
 
     face, bary = tissue.binding
     d_muscles = transfer_muscle_displacement(face, bary, d_musc, tissue.faces)
