@@ -3,9 +3,11 @@
 import json
 
 import numpy as np
+import pytest
 
 from conftest import run_soma
 
+from soma_cli.errors import InputError
 from soma_cli.formats.store import open_store
 
 
@@ -135,6 +137,38 @@ def test_bad_preset_and_existing_folder(tmp_path):
     (tmp_path / "full" / "f").write_text("x")
     r = run_soma("synth", tmp_path / "full", "--preset", "tiny")
     assert r.returncode == 2 and "--force" in r.stderr
+
+
+def test_vertices_and_shots_options(tmp_path):
+    """--vertices decimates the body (weights carried over); --shots films the named protocol shots."""
+    from soma_cli.formats.mesh import read_mesh
+    from soma_cli.formats.subject import load_skin_weights
+    from soma_cli.synth.motions import PROTOCOL, protocol_shots
+
+    assert len(protocol_shots("all")) == len(PROTOCOL) == 20
+    assert protocol_shots("squats, bicep_curls_1") == ("squats_1", "bicep_curls_1", "squats_2")
+    for bad in ("hopping", "squats_3", ","):
+        with pytest.raises(InputError, match="--shots"):
+            protocol_shots(bad)
+    r = run_soma("synth", tmp_path / "x", "--shots", "squats,hopping")
+    assert r.returncode == 2 and "unknown shot or exercise 'hopping'" in r.stderr and len(r.stderr.splitlines()) == 1
+    r = run_soma("synth", tmp_path / "x", "--vertices", "100")
+    assert r.returncode == 2 and "at least 2200 vertices" in r.stderr
+    r = run_soma("synth", tmp_path / "x", "--shots", "squats_1", "--minutes", "1")
+    assert r.returncode == 2 and "give one of them" in r.stderr
+    assert not (tmp_path / "x").exists()
+
+    out = tmp_path / "small"
+    r = run_soma("synth", out, "--preset", "tiny", "--vertices", "2200", "--shots", "lunges_2,squats_1", "--no-render")
+    assert r.returncode == 0, r.stderr[-2000:]
+    meta = json.loads((out / "subject.json").read_text())
+    assert [s["name"] for s in meta["shots"]] == ["squats_1", "lunges_2"]
+    assert [s["split"] for s in meta["shots"]] == ["train", "test"]
+    skin, faces = read_mesh(out / meta["layers"]["skin"])
+    joint_names = open_store(out / "truth/truth.zarr", "truth").attrs["joint_names"]
+    weights, _ = load_skin_weights(out / meta["layers"]["skin_weights"], joint_names)
+    assert 2100 <= len(skin) <= 2300 and weights.shape[0] == len(skin)
+    np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-6)
 
 
 def test_no_render_writes_detections_from_the_truth(tmp_path):

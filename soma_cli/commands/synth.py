@@ -26,6 +26,17 @@ def synth(
                                           help="Rendering processes (default: the CPUs this process may use)."),
     no_render: bool = typer.Option(False, "--no-render", help="Write everything but the videos."),
     preview: bool = typer.Option(False, "--preview", help="Also write preview.png, a contact sheet of every camera."),
+    vertices: Optional[int] = typer.Option(
+        None, "--vertices", metavar="N",
+        help="Decimate the body to N vertices (at least 2,200, the fewest on which every individual muscle has a "
+             "region; the skinning weights are carried over; N at or above "
+             "the full mesh's 12,262 gives the full mesh). Default: the preset's (2,500 tiny, 6,000 demo, full studio)."),
+    shots: Optional[str] = typer.Option(
+        None, "--shots", metavar="all|NAME[,NAME...]",
+        help="The protocol shots to film instead of the preset's: all (the ten exercises, each in its training "
+             "round 1 and test round 2: 20 shots), or a comma-separated list of shot names (squats_1, "
+             "bicep_curls_2, ...) and exercise names (an exercise stands for both its rounds), filmed in protocol "
+             "order. Default: the preset's."),
     duration: Optional[float] = typer.Option(None, "--duration", min=0.5,
                                              help="Seconds per shot (default: the preset's: 5 s tiny, 6.5 s demo and studio)."),
     minutes: Optional[float] = typer.Option(
@@ -83,10 +94,23 @@ def synth(
         if not math.isfinite(minutes):
             raise InputError(f"--minutes {minutes}: give a number of minutes, e.g. 2")
         recording_plan(minutes * 60.0, seed=seed)  # refuses a recording too short, before any work
-    if duration is not None:
-        from dataclasses import replace
+    from dataclasses import replace
 
+    if duration is not None:
         chosen = replace(chosen, duration_s=float(duration))
+    if vertices is not None:
+        from soma_cli.synth.subject import MIN_SUBJECT_VERTICES
+
+        if vertices < MIN_SUBJECT_VERTICES:
+            raise InputError(f"--vertices {vertices}: the individual muscles need a body of at least "
+                             f"{MIN_SUBJECT_VERTICES} vertices; ask for more")
+        chosen = replace(chosen, n_vertices=int(vertices))
+    if shots is not None:
+        if minutes is not None:
+            raise InputError("--shots chooses protocol shots and --minutes makes one recording instead: give one of them")
+        from soma_cli.synth.motions import protocol_shots
+
+        chosen = replace(chosen, shots=protocol_shots(shots))
     if out.exists() and any(out.iterdir()):
         if not force:
             raise InputError(f"{out}: exists and is not empty; pass --force to replace it, or choose another folder")

@@ -123,6 +123,28 @@ SPLIT: dict[str, list[str]] = {
 }
 """Shot names per split: round 1 of every exercise trains, round 2 tests."""
 
+def protocol_shots(spec: str) -> tuple[str, ...]:
+    """Shot names of PROTOCOL chosen by `spec`: "all", or comma-separated shot names ("squats_1") and
+    exercise names ("squats": both its rounds), returned once each in protocol order; InputError naming
+    what is unknown."""
+    names = [s.name for s in PROTOCOL]
+    wanted = [part.strip() for part in spec.split(",") if part.strip()]
+    if not wanted:
+        raise InputError(f"--shots {spec!r}: give all, or shot or exercise names such as squats_1,bicep_curls")
+    if wanted == ["all"]:
+        return tuple(names)
+    chosen = set()
+    for part in wanted:
+        if part in names:
+            chosen.add(part)
+        elif part in EXERCISES:
+            chosen.update(s.name for s in PROTOCOL if s.exercise == part)
+        else:
+            raise InputError(f"--shots: unknown shot or exercise {part!r}; shots are {', '.join(names)} "
+                             f"(or an exercise name for both its rounds, or all)")
+    return tuple(n for n in names if n in chosen)
+
+
 BALL_HEIGHT_M = 0.018
 """Height of the ball-of-foot joint (ToeBase) above the floor when standing (MakeHuman hm08)."""
 

@@ -80,6 +80,10 @@ def presets() -> dict[str, Preset]:
     }
 
 
+MIN_SUBJECT_VERTICES = 2200
+"""The fewest body vertices `soma synth --vertices` accepts: below it (measured: 2,000) a muscle's region
+rule (synth.muscles) selects too few vertices of the decimated body."""
+
 EXCLUDED_JOINTS = ("Head", "Neck1", "LeftHand", "LeftFingerBase", "LeftHandIndex1", "LThumb", "RightHand",
                    "RightFingerBase", "RightHandIndex1", "RThumb", "LeftFoot", "LeftToeBase", "RightFoot",
                    "RightToeBase")
