@@ -37,10 +37,15 @@ scored by `soma_cli.evaluation.synthetic.detection_rates`: the markers the truth
 20 px and <= 45 degrees from the camera, found with their id, and the share of reads naming an id with
 no such marker within 5 px):
 
-    subject                         OpenCV's reading (session 1)   soma's reading
-    tiny (6 cameras)                80.6%, 1.96% wrong             90.9%, 0.19% wrong (1.8x the time)
-    demo (12 cameras, 1355 easy)    72.6%, 1.79% wrong             85.3%, 0.21% wrong (85.2%, 0.12% on
-                                                                   the faster renderer's videos)
+    subject, threshold windows          OpenCV's reading     soma's reading
+    tiny (6 cameras, 1545 easy), 13     65.0%, 0.61% wrong   84.7%, 0.50% wrong (1.8x the time)
+    tiny, 3,13,23                       72.0%, 1.89% wrong   87.1%, 0.54% wrong
+    demo (12 cameras, 1509 easy), 13    64.1%, 1.86% wrong   86.8%, 0.28% wrong
+    demo, 3,13,23                       78.1%, 2.58% wrong   89.4%, 0.44% wrong
+
+(OpenCV's reading: `--corner-refinement none`, its ids from its contour corners. Measured on the
+truth of 2026-12-22, whose flesh bends the printed markers more than the earlier one's: soma's reading
+then gave 90.9% and 85.3% with one window.)
 
 The time is that of soma's whole detection (OpenCV's candidates, refinement, reading): 5.2 -> 9.5 ms
 per 1280x720 frame of the tiny subject. The easy markers still missed on the demo subject are mostly

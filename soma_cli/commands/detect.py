@@ -56,8 +56,8 @@ def detect(
         help="Adaptive-threshold window sizes in pixels, odd and evenly spaced. One window (13) suits "
              "sharp markers of 20-200 px; blurry footage and smaller markers give a few percent more "
              "detections with two or three (7,15, or 3,13,23 as OpenCV's default), at 1.6-2x the time "
-             "(16 px markers: 298 instead of 282 of 300; the tiny subject: 91.8% of the easy markers "
-             "instead of 90.9% with 7,15)."),
+             "(16 px markers: 298 instead of 282 of 300; the tiny subject: 87.1% of the easy markers "
+             "instead of 84.7% with 3,13,23, the demo 89.4% instead of 86.8%)."),
     corner_refinement: str = typer.Option(
         "edges", "--corner-refinement", metavar="edges|none",
         help="edges: sub-pixel corners from straight-line fits to the marker's four outer edges, and ids "
@@ -111,9 +111,9 @@ def detect(
     as another valid id). A near miss is read again from slightly shifted and scaled corners, and kept
     when two of those readings agree. On 300 rendered markers in a 1920x1080 frame this finds 299 of 20
     px markers, 282 of 16 px ones and 253 of blurred 25 px ones (OpenCV's defaults: 253, 59 and 182),
-    no wrong ids, in ~0.6 of the defaults' time; on the synthetic subjects' videos it finds 90.9%
-    (tiny) and 85.3% (demo) of the easy markers with 0.19% and 0.21% wrong ids (OpenCV's reading with
-    the same parameters: 80.6% and 72.6%, with 1.96% and 1.79% wrong), at 1.8x its time. Blurry
+    no wrong ids, in ~0.6 of the defaults' time; on the synthetic subjects' videos it finds 84.7%
+    (tiny) and 86.8% (demo) of the easy markers with 0.50% and 0.28% wrong ids (OpenCV's reading with
+    the same parameters: 65.0% and 64.1%, with 0.61% and 1.86% wrong), at 1.8x its time. Blurry
     footage and markers under 20 px gain a few percent more with `--threshold-windows 7,15` or
     `3,13,23`, at 1.6-2x the time. `--inverted` also finds white-on-black markers.
     `--corner-refinement none` gives OpenCV's detections as they are (its ids and integer contour
