@@ -103,9 +103,9 @@ RECORDING_SHOT = "recording"
 
 RECORDING_FLESH = False
 """Whether a --minutes recording's truth has synth.tissue's step 4, the dual-quaternion flesh correctives. Off:
-their per-frame prism safety check costs ~0.25 s a frame on the tiny body (measured; hours for a 45-minute
-recording), and a scale fixture needs the data's size, not that part of its shape. The bulging muscles and
-squeezed fat (steps 2-3) are there."""
+they cost ~30 ms a frame on the demo body (two dual-quaternion skinnings and their inversion; measured:
+2 ms a frame without them), twice the rest of a recording's frame, and a scale fixture needs the data's
+size, not that part of its shape. The bulging muscles and squeezed fat (steps 2-3) are there."""
 
 CHUNK_BUDGET = 8_000_000
 """Frames x cameras x landmarks per time chunk of a recording: ~64 frames for the tiny and demo presets,
