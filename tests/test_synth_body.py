@@ -471,9 +471,10 @@ def _transforms(body, rotations):
 @pytest.mark.parametrize("size", ["tiny", "full"])
 def test_flesh_correctives_keep_every_prism_and_grow_with_the_bend(size, request):
     """Step 4 (the diffused dual-quaternion flesh): nothing at the bind pose, growing with the bend,
-    bounded by FLESH_LIMIT_M, and broad. (Known limit, soma_cli/synth/tissue.py: the bone layer gets no
-    correction, so at large bends some muscle -> bone prisms of the truth shear past flat.)"""
-    from soma_cli.synth.tissue import FLESH_LIMIT_M, true_displacements
+    bounded by FLESH_LIMIT_M, and broad; no layer moves through the one beneath along its normal. (Known
+    limit, soma_cli/synth/tissue.py: tangential shear is not bounded, so at large bends some thin prisms of
+    the truth shear past flat.)"""
+    from soma_cli.synth.tissue import FAT_INWARD_LIMIT, FLESH_LIMIT_M, INWARD_LIMIT, true_displacements
 
     prefix = "tiny_" if size == "tiny" else ""
     body = request.getfixturevalue("tiny" if size == "tiny" else "body")
@@ -492,6 +493,14 @@ def test_flesh_correctives_keep_every_prism_and_grow_with_the_bend(size, request
     squeeze_mm = np.linalg.norm(without.d_skin - without.d_musc, axis=2).max() * 1e3
     assert size_mm.max() <= FLESH_LIMIT_M * 1e3 + squeeze_mm + 1e-6
     assert 3.0 < np.percentile(size_mm[-1], 90) < FLESH_LIMIT_M * 1e3  # a broad field, not a few vertices
+    # the layers' inward motion is saturated: the muscle layer keeps > 1 - INWARD_LIMIT of its thickness and
+    # the fat > 1 - FAT_INWARD_LIMIT of its own, at every vertex and bend
+    normals = tissue.normals
+    muscle_in = -np.einsum("tnk,nk->tn", with_flesh.d_musc, normals)
+    fat_in = -np.einsum("tnk,nk->tn", with_flesh.d_skin - with_flesh.d_musc, normals)
+    assert np.all(muscle_in < INWARD_LIMIT * tissue.muscle_thickness + 1e-12)
+    assert np.all(fat_in < FAT_INWARD_LIMIT * tissue.fat + 1e-12)
+    assert muscle_in.max() > 0 and fat_in.max() > 0  # the flesh does push inward somewhere
     # the muscle layer takes (nearly) the skin's correction: the fat is carried, not sheared
     musc = with_flesh.d_musc - without.d_musc
     assert np.percentile(np.linalg.norm(musc - flesh, axis=2) * 1e3, 99) < 0.25 * np.percentile(size_mm[-1], 90)
