@@ -4,6 +4,9 @@
 #   bash examples/pipeline.sh [PRESET [WORK_DIR]]     (default: demo out/demo)
 #
 # SOMA_SUBJECT=DIR uses an existing subject folder instead of making one with soma synth.
+# The demo preset films all ten exercises in two rounds (20 shots); the main job films two of them, bicep
+# curls and squats in both rounds, so that it ends within 20 minutes on 2 cores. SOMA_SHOTS=all (or any
+# list soma synth --shots takes) films others.
 # synth -> annotate -> bind; per shot: detect | triangulate | filter | residuals; the capture scored
 # against the subject's ground truth; train on the training shots; eval on the test shots (LBS vs SOMA,
 # with the truth); export a test motion as an OBJ sequence. The last thing printed is the evaluation table.
@@ -13,8 +16,15 @@ WORK="${2:-out/$PRESET}"
 SUBJECT="${SOMA_SUBJECT:-$WORK/subject}"
 mkdir -p "$WORK"
 
+SHOTS="${SOMA_SHOTS:-}"
+if [ -z "$SHOTS" ] && [ "$PRESET" = demo ]; then
+    SHOTS=bicep_curls_1,squats_1,bicep_curls_2,squats_2
+fi
 if [ -z "${SOMA_SUBJECT:-}" ]; then
-    soma synth "$SUBJECT" --preset "$PRESET" --preview --force >"$WORK/synth.json"
+    shots_option=()
+    [ -n "$SHOTS" ] && shots_option=(--shots "$SHOTS")
+    soma synth "$SUBJECT" --preset "$PRESET" ${shots_option[@]+"${shots_option[@]}"} --preview --force \
+        >"$WORK/synth.json"
 fi
 soma annotate "$SUBJECT/suit/suit_atlas.png" --mesh "$SUBJECT/suit/skin_bind_uv.obj" --suit "$SUBJECT/suit/suit.json" \
     -o "$WORK/annotation.json" --force >"$WORK/annotate.json"

@@ -146,7 +146,7 @@ def test_vertices_and_shots_options(tmp_path):
     from soma_cli.synth.motions import PROTOCOL, protocol_shots
 
     assert len(protocol_shots("all")) == len(PROTOCOL) == 20
-    assert protocol_shots("squats, bicep_curls_1") == ("squats_1", "bicep_curls_1", "squats_2")
+    assert protocol_shots("bicep_curls_1,squats, bicep_curls_1") == ("bicep_curls_1", "squats_1", "squats_2")
     for bad in ("hopping", "squats_3", ","):
         with pytest.raises(InputError, match="--shots"):
             protocol_shots(bad)
@@ -162,8 +162,8 @@ def test_vertices_and_shots_options(tmp_path):
     r = run_soma("synth", out, "--preset", "tiny", "--vertices", "2200", "--shots", "lunges_2,squats_1", "--no-render")
     assert r.returncode == 0, r.stderr[-2000:]
     meta = json.loads((out / "subject.json").read_text())
-    assert [s["name"] for s in meta["shots"]] == ["squats_1", "lunges_2"]
-    assert [s["split"] for s in meta["shots"]] == ["train", "test"]
+    assert [s["name"] for s in meta["shots"]] == ["lunges_2", "squats_1"]
+    assert [s["split"] for s in meta["shots"]] == ["test", "train"]
     skin, faces = read_mesh(out / meta["layers"]["skin"])
     joint_names = open_store(out / "truth/truth.zarr", "truth").attrs["joint_names"]
     weights, _ = load_skin_weights(out / meta["layers"]["skin_weights"], joint_names)

@@ -18,8 +18,8 @@ def synth(
     preset: str = typer.Option("demo", "--preset", "-p",
                                help="tiny (tests: 2,500 vertices, 120 markers of 3 cm, 6 upper-body cameras, "
                                     "bicep curls in a training and a test round of 5 s), demo (6,000 vertices, 110 "
-                                    "markers of 3.5 cm, 12 cameras, curls and squats in a training and a test round "
-                                    "of 6.5 s) or studio (paper scale: full body, 2,310 markers, 120 cameras, all "
+                                    "markers of 3.5 cm, 12 cameras, all ten exercises in a training and a test round "
+                                    "of 6.5 s: 20 shots) or studio (paper scale: full body, 2,310 markers, 120 cameras, all "
                                     "ten exercises; no videos)."),
     seed: int = typer.Option(0, "--seed", help="Seed of every random choice: the same seed gives the same subject."),
     workers: Optional[int] = typer.Option(None, "--workers", "-j", min=1,
@@ -35,8 +35,8 @@ def synth(
         None, "--shots", metavar="all|NAME[,NAME...]",
         help="The protocol shots to film instead of the preset's: all (the ten exercises, each in its training "
              "round 1 and test round 2: 20 shots), or a comma-separated list of shot names (squats_1, "
-             "bicep_curls_2, ...) and exercise names (an exercise stands for both its rounds), filmed in protocol "
-             "order. Default: the preset's."),
+             "bicep_curls_2, ...) and exercise names (an exercise stands for both its rounds), filmed in the "
+             "order given (a shot's motion is drawn from --seed and its place in that order). Default: the preset's."),
     duration: Optional[float] = typer.Option(None, "--duration", min=0.5,
                                              help="Seconds per shot (default: the preset's: 5 s tiny, 6.5 s demo and studio)."),
     minutes: Optional[float] = typer.Option(

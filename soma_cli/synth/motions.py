@@ -124,25 +124,26 @@ SPLIT: dict[str, list[str]] = {
 """Shot names per split: round 1 of every exercise trains, round 2 tests."""
 
 def protocol_shots(spec: str) -> tuple[str, ...]:
-    """Shot names of PROTOCOL chosen by `spec`: "all", or comma-separated shot names ("squats_1") and
-    exercise names ("squats": both its rounds), returned once each in protocol order; InputError naming
-    what is unknown."""
+    """Shot names of PROTOCOL chosen by `spec`: "all" (protocol order), or comma-separated shot names
+    ("squats_1") and exercise names ("squats": its rounds 1 and 2), once each in the order given (a shot's
+    motion is drawn from the seed and its place in that order); InputError naming what is unknown."""
     names = [s.name for s in PROTOCOL]
     wanted = [part.strip() for part in spec.split(",") if part.strip()]
     if not wanted:
         raise InputError(f"--shots {spec!r}: give all, or shot or exercise names such as squats_1,bicep_curls")
     if wanted == ["all"]:
         return tuple(names)
-    chosen = set()
+    chosen: list[str] = []
     for part in wanted:
         if part in names:
-            chosen.add(part)
+            expanded = [part]
         elif part in EXERCISES:
-            chosen.update(s.name for s in PROTOCOL if s.exercise == part)
+            expanded = [s.name for s in sorted(PROTOCOL, key=lambda s: s.round) if s.exercise == part]
         else:
             raise InputError(f"--shots: unknown shot or exercise {part!r}; shots are {', '.join(names)} "
                              f"(or an exercise name for both its rounds, or all)")
-    return tuple(n for n in names if n in chosen)
+        chosen += [n for n in expanded if n not in chosen]
+    return tuple(chosen)
 
 
 BALL_HEIGHT_M = 0.018

@@ -69,12 +69,12 @@ def _all_shots() -> tuple[str, ...]:
 
 def presets() -> dict[str, Preset]:
     """The named presets (documented in soma-synth(1))."""
-    # demo: two exercises, each performed twice (round 1 trains, round 2 tests): rendering time bounds it
-    demo_shots = ("bicep_curls_1", "squats_1", "bicep_curls_2", "squats_2")
+    # demo: the whole protocol, each exercise performed twice (round 1 trains, round 2 tests); the main job
+    # (examples/pipeline.sh) films two of its exercises with --shots
     return {
         "tiny": Preset("tiny", 2500, 120, 0.03, 2048, "tiny", 1280, 720,
                        ("bicep_curls_1", "bicep_curls_2"), 5.0),
-        "demo": Preset("demo", 6000, 110, 0.035, 4096, "demo", 1280, 720, demo_shots, 6.5),
+        "demo": Preset("demo", 6000, 110, 0.035, 4096, "demo", 1280, 720, _all_shots(), 6.5),
         "studio": Preset("studio", None, 2310, 0.0085, 8192, "studio", 1280, 720, _all_shots(), 6.5,
                          render=False),
     }
@@ -199,6 +199,20 @@ def marker_view_geometry(landmarks: np.ndarray, rig) -> tuple[np.ndarray, np.nda
     return edges.transpose(1, 0, 2).astype(np.float32), angle.transpose(1, 0, 2).astype(np.float32)
 
 
+def _shot_truth(task):
+    """Worker: one shot's true motion, its mocap version and `pose_truth` (module docstring, steps 4-7) ->
+    (ExerciseMotion, (seen rotations, seen root), pose_truth's dict with the posed skin in float32)."""
+    from soma_cli.synth.motions import FPS, make_motion, mocap_pose_error
+
+    (name, exercise, load, duration_s, shot_seed, body, tissue, faces, corner_face, corner_bary, rig) = task
+    true = make_motion(exercise, body, duration_s=duration_s, fps=FPS, seed=shot_seed)
+    seen = mocap_pose_error(true.local_rotations, true.root_translation, seed=shot_seed)
+    chunk = pose_truth(body, tissue, faces, corner_face, corner_bary, rig, true.local_rotations,
+                       true.root_translation, load)
+    chunk["posed"] = chunk["posed"].astype(np.float32)  # what the renderer takes; half the transfer
+    return true, seen, chunk
+
+
 def _render_shot_camera(task) -> tuple[str, int]:
     """Worker: render every frame of one shot from one camera and write the video (module docstring, step 8)."""
     import cv2
@@ -311,14 +325,22 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
                                      static=_static_truth(corner_face, corner_bary, straddles, marker_muscle,
                                                           corner_muscle))
         preset = replace(preset, shots=())
+    # the shots' truths are independent: computed in parallel, then written in shot order
+    from soma_cli.runtime.parallel import run_tasks
+
+    truth_tasks = [(name, protocol[name].exercise, loads[protocol[name].load], preset.duration_s, seed * 1000 + k,
+                    body, tissue, faces, corner_face, corner_bary, rig) for k, name in enumerate(preset.shots)]
+    shot_truths = [None] * len(truth_tasks)
+    with log.progress("synth: shots' motions and truth", total=len(truth_tasks), unit="shots") as advance:
+        for k, result in run_tasks(_shot_truth, truth_tasks, workers=min(workers, len(truth_tasks) or 1)):
+            shot_truths[k] = result
+            advance()
     for k, name in enumerate(preset.shots):
         shot = protocol[name]
         log.info(f"synth: shot {name} ({k + 1}/{len(preset.shots)})")
-        true = make_motion(shot.exercise, body, duration_s=preset.duration_s, fps=FPS, seed=seed * 1000 + k)
-        seen_rot, seen_root = mocap_pose_error(true.local_rotations, true.root_translation, seed=seed * 1000 + k)
+        true, (seen_rot, seen_root), chunk = shot_truths[k]
+        shot_truths[k] = None  # written below: its memory goes with it
         load = loads[shot.load]
-        chunk = pose_truth(body, tissue, faces, corner_face, corner_bary, rig, true.local_rotations,
-                           true.root_translation, load)
         posed, landmarks, canon, truth = chunk["posed"], chunk["landmarks"], chunk["residuals"], chunk["tissue"]
         visible, corners2d, side, angle = chunk["visible"], chunk["corners2d"], chunk["side"], chunk["angle"]
         T = len(posed)
@@ -345,7 +367,7 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
         if render:
             for c, camera in enumerate(rig):
                 render_tasks.append((shot_dir / "videos" / f"{camera.name}{preset.video_ext}",
-                                     posed.astype(np.float32), faces, atlas.face_uv, atlas_image, camera, FPS,
+                                     posed, faces, atlas.face_uv, atlas_image, camera, FPS,
                                      preset.blur_sigma_px, preset.noise_sigma, (seed * 1000 + k) * 100 + c))
 
     # 8. rendering
