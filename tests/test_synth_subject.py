@@ -139,6 +139,18 @@ def test_bad_preset_and_existing_folder(tmp_path):
     assert r.returncode == 2 and "--force" in r.stderr
 
 
+def test_contact_sheet_frame_sees_the_subject_in_every_camera():
+    from soma_cli.synth.subject import contact_sheet_frame
+
+    visible = np.zeros((7, 3, 10), dtype=bool)
+    visible[:, 0, :8] = True           # camera 0 sees 8 landmarks in every frame
+    visible[1:6, 1, :5] = True         # camera 1 sees 5 in frames 1-5 (the subject walks out of it)
+    visible[:, 2, :6] = True
+    assert contact_sheet_frame(visible) == 3     # frames 1-5 tie; 3 is the middle of the shot
+    visible[5, 1, :7] = True
+    assert contact_sheet_frame(visible) == 5     # the one frame every camera sees best
+
+
 def test_vertices_and_shots_options(tmp_path):
     """--vertices decimates the body (weights carried over); --shots films the named protocol shots."""
     from soma_cli.formats.mesh import read_mesh

@@ -262,7 +262,7 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
     if minutes is not None:
         render = False
         if preview:
-            raise InputError("--preview shows the shots' middle frames; a --minutes recording has none: drop "
+            raise InputError("--preview shows a frame of the first shot; a --minutes recording has no shots: drop "
                              "--preview")
     out = Path(out)
     for sub in ("layers/individual_muscles", "suit", "shots", "truth/motions"):
@@ -754,14 +754,24 @@ def _marker_muscles(muscles, corner_face: np.ndarray, n_faces: int) -> tuple[np.
     return corner_muscle, marker_muscle
 
 
+def contact_sheet_frame(visible: np.ndarray) -> int:
+    """The frame of a shot that the contact sheet shows, from its visibility (T, C, L) bool: the one in which
+    the camera seeing the fewest landmarks sees the most (the subject in every camera's view: a walking
+    shot leaves some cameras' frames), the nearest to the middle of the shot among equals."""
+    counts = np.asarray(visible).sum(axis=2).min(axis=1)  # (T,)
+    best = np.flatnonzero(counts == counts.max())
+    return int(best[np.argmin(np.abs(best - (len(counts) - 1) / 2.0))])
+
+
 def write_contact_sheet(path: Path, body, faces, atlas, atlas_image, rig, arrays, preset, seed) -> None:
-    """A PNG grid of every camera's view of the middle frame of the first shot (what the videos show)."""
+    """A PNG grid of every camera's view of one frame of the first shot (what the videos show):
+    `contact_sheet_frame`."""
     import cv2
 
     from soma_cli.synth.render import atlas_pyramid, render_textured
 
     first = arrays["d_skin"][0]
-    t = len(first) // 2
+    t = contact_sheet_frame(arrays["visible"][0])
     # the posed skin of that frame: re-pose here (cheap) rather than keep every frame in memory
     from soma_cli.body.kinematics import forward_kinematics
     from soma_cli.body.lbs import linear_blend_skinning, relative_transforms
