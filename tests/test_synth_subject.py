@@ -181,6 +181,18 @@ def test_vertices_and_shots_options(tmp_path):
     weights, _ = load_skin_weights(out / meta["layers"]["skin_weights"], joint_names)
     assert 2100 <= len(skin) <= 2300 and weights.shape[0] == len(skin)
     np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-6)
+    # the shots' truths are computed in parallel: one worker gives the same subject, bit for bit
+    one = tmp_path / "one"
+    r = run_soma("synth", one, "--preset", "tiny", "--vertices", "2200", "--shots", "lunges_2,squats_1", "--no-render",
+                 "-j", "1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    a, b = open_store(out / "truth/truth.zarr", "truth"), open_store(one / "truth/truth.zarr", "truth")
+    for name in ("landmarks", "visible", "corners2d", "d_skin", "d_muscles", "pose6d"):
+        np.testing.assert_array_equal(a.read(name), b.read(name), err_msg=name)
+    for shot in meta["shots"]:
+        det_a = open_store(out / "shots" / shot["name"] / "detections.zarr", "detections")
+        det_b = open_store(one / "shots" / shot["name"] / "detections.zarr", "detections")
+        np.testing.assert_array_equal(det_a.read("corners"), det_b.read("corners"))
 
 
 def test_no_render_writes_detections_from_the_truth(tmp_path):
