@@ -123,6 +123,7 @@ SPLIT: dict[str, list[str]] = {
 }
 """Shot names per split: round 1 of every exercise trains, round 2 tests."""
 
+
 def protocol_shots(spec: str) -> tuple[str, ...]:
     """Shot names of PROTOCOL chosen by `spec`: "all" (protocol order), or comma-separated shot names
     ("squats_1") and exercise names ("squats": its rounds 1 and 2), once each in the order given (a shot's

@@ -201,15 +201,23 @@ def marker_view_geometry(landmarks: np.ndarray, rig) -> tuple[np.ndarray, np.nda
 
 def _shot_truth(task):
     """Worker: one shot's true motion, its mocap version and `pose_truth` (module docstring, steps 4-7) ->
-    (ExerciseMotion, (seen rotations, seen root), pose_truth's dict with the posed skin in float32)."""
+    (ExerciseMotion, (seen rotations, seen root), pose_truth's dict). The posed skin, landmarks, residuals and
+    displacements come in float32, as the renderer and the truth store take them: half the memory while every
+    shot's truth waits to be written."""
+    from dataclasses import replace
+
     from soma_cli.synth.motions import FPS, make_motion, mocap_pose_error
 
-    (name, exercise, load, duration_s, shot_seed, body, tissue, faces, corner_face, corner_bary, rig) = task
+    (exercise, load, duration_s, shot_seed, body, tissue, faces, corner_face, corner_bary, rig) = task
     true = make_motion(exercise, body, duration_s=duration_s, fps=FPS, seed=shot_seed)
     seen = mocap_pose_error(true.local_rotations, true.root_translation, seed=shot_seed)
     chunk = pose_truth(body, tissue, faces, corner_face, corner_bary, rig, true.local_rotations,
                        true.root_translation, load)
-    chunk["posed"] = chunk["posed"].astype(np.float32)  # what the renderer takes; half the transfer
+    for key in ("posed", "landmarks", "residuals"):
+        chunk[key] = chunk[key].astype(np.float32)
+    truth = chunk["tissue"]
+    chunk["tissue"] = replace(truth, d_musc=truth.d_musc.astype(np.float32), d_skin=truth.d_skin.astype(np.float32),
+                              d_muscles=truth.d_muscles.astype(np.float32))
     return true, seen, chunk
 
 
@@ -250,7 +258,7 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
     from soma_cli.formats.suit import save_suit
     from soma_cli.synth.body import load_body
     from soma_cli.synth.layers import make_layers
-    from soma_cli.synth.motions import FPS, PROTOCOL, SPLIT, make_motion, mocap_pose_error
+    from soma_cli.synth.motions import FPS, PROTOCOL, SPLIT
     from soma_cli.synth.muscles import make_muscles
     from soma_cli.synth.studio import studio_preset
     from soma_cli.synth.suit import draw_markers, make_atlas, marker_corners, place_markers, suit_description
@@ -328,11 +336,11 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
     # the shots' truths are independent: computed in parallel, then written in shot order
     from soma_cli.runtime.parallel import run_tasks
 
-    truth_tasks = [(name, protocol[name].exercise, loads[protocol[name].load], preset.duration_s, seed * 1000 + k,
+    truth_tasks = [(protocol[name].exercise, loads[protocol[name].load], preset.duration_s, seed * 1000 + k,
                     body, tissue, faces, corner_face, corner_bary, rig) for k, name in enumerate(preset.shots)]
     shot_truths = [None] * len(truth_tasks)
     with log.progress("synth: shots' motions and truth", total=len(truth_tasks), unit="shots") as advance:
-        for k, result in run_tasks(_shot_truth, truth_tasks, workers=min(workers, len(truth_tasks) or 1)):
+        for k, result in run_tasks(_shot_truth, truth_tasks, workers=workers):
             shot_truths[k] = result
             advance()
     for k, name in enumerate(preset.shots):
