@@ -215,6 +215,7 @@ def export(
             exported = 0
             with log.progress("export", total=len(selection), unit="frames") as advance:
                 for frame_numbers, outputs in source.blocks(selection, chunk_frames):
+                    _require_finite_frames(outputs, frame_numbers, chosen, next(iter(source.description.values())))
                     colours = {name: _colours(name, outputs, topology, scale_m) if colors else None
                                for name in chosen}
                     for k, frame in enumerate(frame_numbers):  # a frame's layers together: a render needs them all
@@ -241,6 +242,20 @@ def export(
         (folder.partial / "export.json").write_text(json.dumps(record, indent=1) + "\n")
     emit("export", out, format=fmt, layers=chosen, frames=exported, files=int(sink.files) + 1,
          vertices=counts)
+
+
+def _require_finite_frames(outputs: dict, frame_numbers, chosen, description) -> None:
+    """ComputeError naming the frame unless the chosen layers' vertices are all finite (nothing is exported)."""
+    import numpy as np
+
+    from soma_cli.errors import ComputeError
+
+    for name in chosen:
+        finite = np.isfinite(np.asarray(outputs[name])).reshape(len(frame_numbers), -1).all(axis=1)
+        if not finite.all():
+            frame = int(np.asarray(frame_numbers)[np.flatnonzero(~finite)[0]])
+            raise ComputeError(f"{description}: {name} vertices of frame {frame} are not finite (NaN or "
+                               "infinite); nothing was exported; check the model (soma eval) or rerun soma infer")
 
 
 # ----------------------------------------------------------------------------------------------- options

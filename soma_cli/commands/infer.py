@@ -148,6 +148,7 @@ def infer(
                                                             setup.bind_offsets, root_axes)
                 for frames, outputs in predict_poses(model, setup, window.local_rotations(), translations,
                                                      batch_size=step, device=torch_device):
+                    require_finite(outputs, start + frames.start, model_dir)
                     if pending is not None:
                         advance(pending.result())  # the previous write's error, if any, surfaces here
                     pending = background.submit(write, slice(start + frames.start, start + frames.stop), outputs)
@@ -265,6 +266,25 @@ def predict_poses(model, setup: InferenceSetup, local_rotations, local_translati
                                np.zeros((0, n_joints)))
     yield from predict_batches(model, pose.features, pose.transforms, setup.template, batch_size=batch_size,
                                device=device, muscles=bool(setup.selected))
+
+
+def require_finite(outputs: dict, first_frame: int, source, names=None) -> None:
+    """ComputeError unless every value of the chosen `outputs` arrays (frames first, from frame `first_frame`)
+    is finite: a NaN or an infinity in a mesh is never written (a weights file that is damaged but parses, a
+    pose far outside the training data, a store of an older soma)."""
+    import numpy as np
+
+    from soma_cli.errors import ComputeError
+
+    for name in names if names is not None else sorted(outputs):
+        values = np.asarray(outputs[name])
+        finite = np.isfinite(values)
+        if not finite.all():
+            bad = np.flatnonzero(~finite.reshape(len(values), -1).all(axis=1))
+            raise ComputeError(f"{source}: {name} of frame {first_frame + int(bad[0])} is not finite "
+                               f"({int((~finite).sum())} NaN or infinite values in frames {first_frame + int(bad[0])}-"
+                               f"{first_frame + int(bad[-1])}); nothing was written; check the model (soma eval) "
+                               "and the motion")
 
 
 def _recorded_canonical(config, model_dir: Path) -> Path:

@@ -20,16 +20,31 @@ def info(
         None, "--positions", metavar="OUT.csv",
         help="BVH only: write the world position of every joint and End Site (named PARENT_End) in every frame to OUT.csv (one row per frame, "
              "columns JOINT_x, JOINT_y, JOINT_z in file order, in the file's own units)."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing --positions file."),
+    verify: bool = typer.Option(
+        False, "--verify",
+        help="Stores only: read every chunk and check it against the store's integrity record (present, "
+             "checksum); a missing or damaged chunk is an error naming it. Without it only the presence of "
+             "every recorded chunk is checked."),
 ) -> None:
     """Describe a store (kind, arrays with shape, dtype, chunks and size on disk, attributes, inputs) or a
     BVH file (joints, parents, channel orders, frame count and rate)."""
     from soma_cli.formats.manifest import input_path
-    from soma_cli.formats.store import SCHEMAS
+    from soma_cli.formats.store import SCHEMAS, check_output_parent
 
     target = input_path(target, tuple(SCHEMAS), "store")
     if target.suffix.lower() == ".bvh":
         from soma_cli.formats import bvh
 
+        if verify:
+            raise InputError(f"{target}: --verify applies to stores only")
+        if positions is not None:
+            if positions.exists() and not force:
+                raise InputError(f"{positions}: output exists; pass --force to replace it, or choose another "
+                                 "--positions file")
+            if positions.is_dir():
+                raise InputError(f"{positions}: is a folder; give a file name for --positions")
+            check_output_parent(positions)
         summary = bvh.describe_bvh(target)
         if positions is not None:
             bvh.write_positions_csv(target, positions)
@@ -38,14 +53,23 @@ def info(
         return
     if positions is not None:
         raise InputError(f"{target}: --positions applies to BVH files only")
-    summary = describe_store(target)
+    summary = describe_store(target, verify=verify)
     _print(summary, as_json, _store_text)
 
 
-def describe_store(path: Path) -> dict:
-    from soma_cli.formats.store import open_store, size_on_disk
+def describe_store(path: Path, verify: bool = False) -> dict:
+    from soma_cli.formats.store import INTEGRITY_ATTR, missing_chunks, open_store, size_on_disk, verify_store
 
     store = open_store(path)
+    # A store that opens is not yet a whole one: a deleted chunk only shows when it is read, so info (which
+    # people ask "is this complete?") checks at least that every recorded chunk is there.
+    missing = missing_chunks(store)
+    if missing:
+        name = missing[0].split("/c/")[0].removesuffix("/c")
+        more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+        raise InputError(f"{path}: array {name}: chunk {missing[0]} is missing{more}; the store is damaged: "
+                         "rerun the command that made it")
+    verified = verify_store(path) if verify else None
     arrays = {}
     for name, arr in sorted(store.group.arrays(), key=lambda kv: kv[0]):
         arrays[name] = {
@@ -54,9 +78,14 @@ def describe_store(path: Path) -> dict:
             "chunks": list(arr.chunks),
             "bytes_on_disk": size_on_disk(path / name),
         }
-    attrs = {k: v for k, v in store.attrs.items() if k not in ("inputs",)}
-    return {"kind": store.kind, "path": str(path), "arrays": arrays, "attrs": attrs,
-            "inputs": store.attrs.get("inputs", []), "bytes_on_disk": size_on_disk(path)}
+    attrs = {k: v for k, v in store.attrs.items() if k not in ("inputs", INTEGRITY_ATTR)}
+    integrity = "recorded" if store.records is not None else "none (written before soma recorded it)"
+    summary = {"kind": store.kind, "path": str(path), "arrays": arrays, "attrs": attrs,
+               "inputs": store.attrs.get("inputs", []), "bytes_on_disk": size_on_disk(path),
+               "integrity": integrity}
+    if verified is not None:
+        summary["verified"] = {k: verified[k] for k in ("chunks", "checksummed_chunks", "decoded_chunks", "bytes")}
+    return summary
 
 
 def _print(summary: dict, as_json: bool, text) -> None:
@@ -91,6 +120,11 @@ def _store_text(s: dict) -> str:
         lines.append(f"  {key}: {_short(value)}")
     lines.append("inputs:" + ("" if s["inputs"] else " (none)"))
     lines.extend(f"  {p}" for p in s["inputs"])
+    lines.append(f"integrity: {s['integrity']}")
+    if "verified" in s:
+        v = s["verified"]
+        how = f"{v['checksummed_chunks']} by checksum, {v['decoded_chunks']} decoded"
+        lines.append(f"verified: {v['chunks']} chunks ({how}), {_human(v['bytes'])}: all whole")
     return "\n".join(lines)
 
 

@@ -21,7 +21,7 @@ from soma_cli.errors import InputError
 from soma_cli.runtime import log
 
 DEFAULT_HOST = "127.0.0.1"
-DEFAULT_PORT = 8080
+DEFAULT_PORT = 0
 
 
 def view(
@@ -50,8 +50,8 @@ def view(
              "lets every machine that can reach this one see the data (a warning is printed)."),
     port: int = typer.Option(
         DEFAULT_PORT, "--port", metavar="PORT", min=0, max=65535,
-        help="The TCP port; 0 picks a free one. When PORT is taken the next free one is used. The URL is "
-             "printed in the manifest line."),
+        help="The TCP port; 0 (the default) picks a free one. A PORT that is taken is an error. The URL is "
+             "printed in the manifest line and on stderr."),
     scale_mm: Optional[float] = typer.Option(
         None, "--scale-mm", metavar="MM", min=0.001, show_default=False,
         help="The colour scale: +-MM is full red / blue. Default: the 99th percentile of the displacement over "
@@ -126,8 +126,6 @@ def view(
         from soma_cli.viewer.server import Viewer
 
         viewer = Viewer(data, host=host, port=port, scale_m=scale_mm / 1000.0 if scale_mm is not None else None, up=up)
-        if port and viewer.port != port:
-            log.warn(f"port {port} is taken: serving on port {viewer.port}")
         emit("viewer", source, url=viewer.url, host=host, port=viewer.port, predictions=str(predictions_path),
              frames=data.n_frames, vertices=data.n_vertices, muscles=[m.name for m in data.muscles],
              residuals=str(residuals) if residuals is not None else None)

@@ -19,7 +19,7 @@ import uuid
 from pathlib import Path
 
 from soma_cli.errors import InputError
-from soma_cli.formats.store import Lock, partial_path
+from soma_cli.formats.store import _WRITE_ERRNOS, Lock, check_output_parent, partial_path
 
 
 class OutputFolder:
@@ -30,8 +30,7 @@ class OutputFolder:
             raise InputError(f"{self.path}: output exists; pass --force to replace it, or choose another -o")
         if self.path.exists() and not self.path.is_dir():
             raise InputError(f"{self.path}: exists and is not a folder; choose another -o")
-        if not self.path.parent.is_dir():
-            raise InputError(f"{self.path.parent}: output's parent folder does not exist")
+        check_output_parent(self.path)
         self.lock = Lock(self.path)
 
     def __enter__(self) -> "OutputFolder":
@@ -40,6 +39,10 @@ class OutputFolder:
             if self.partial.exists():
                 shutil.rmtree(self.partial)
             self.partial.mkdir()
+        except OSError as error:
+            self.lock.release()
+            raise InputError(f"{self.path}: cannot write: {error.strerror or error}; choose an output where "
+                             "this user may write") from None
         except BaseException:
             self.lock.release()
             raise
@@ -56,6 +59,10 @@ class OutputFolder:
             raise
         finally:
             self.lock.release()
+        if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:
+            # a full disk or a folder turned read-only midway is the user's to fix: one line naming the output
+            raise InputError(f"{self.path}: cannot write: {exc.strerror or exc}; nothing was left behind; free "
+                             "space or choose an output where this user may write") from exc
         return False
 
     def _commit(self) -> None:

@@ -6,17 +6,30 @@ under a hidden partial name beside its final path (`.NAME.partial`) while an exc
 (`.NAME.lock`) is held, and renamed into place only when complete: a killed writer never leaves a store
 that opens as complete, and two writers of the same output never mix (the second fails clearly).
 `man soma-formats` is the authority on each kind's arrays; SCHEMAS below is its machine-readable form.
+
+Integrity. Every array soma writes ends its chunk pipeline with zarr's crc32c codec (a CRC-32C of each encoded
+chunk appended to it), and `commit` records, in the same root-attribute write that sets `soma_complete`,
+`soma_integrity`: per array its chunk grid and which chunks exist (zarr leaves out chunks that hold only the
+fill value, so "absent" is a legitimate state and cannot be told from "deleted" without this record). Stores
+are read through `CheckedStore`, which turns a recorded chunk that is gone, a chunk whose checksum fails
+(flipped bytes, a truncated file) and a metadata file that is not JSON into an InputError naming the store,
+the array and the chunk, whichever code path reads it. Stores written before this record existed (no
+`soma_integrity` attribute) are read as before; `verify_store` checks a whole store (`soma info --verify`).
 """
 
 from __future__ import annotations
 
+import asyncio
+import base64
 import errno
 import fcntl
+import json
 import os
 import shutil
 import sys
 import time
 import uuid
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -224,6 +237,20 @@ def _sidecar(path: Path, suffix: str) -> Path:
     return path.parent / f".{path.name}.{suffix}"
 
 
+def check_output_parent(path: str | Path) -> None:
+    """InputError unless the folder that will hold output `path` exists and is a folder: the nearest existing
+    ancestor is named, and a file in the way is called a file (not "does not exist")."""
+    parent = Path(path).parent
+    if parent.is_dir():
+        return
+    ancestor = parent
+    while not os.path.lexists(ancestor) and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if os.path.lexists(ancestor) and not ancestor.is_dir():
+        raise InputError(f"{path}: {ancestor} is a file, not a folder; choose an output inside a folder")
+    raise InputError(f"{parent}: output folder does not exist; create it or choose another output")
+
+
 def partial_path(path: str | Path) -> Path:
     """Where the store at `path` is written until it is complete."""
     return _sidecar(Path(path), "partial")
@@ -237,9 +264,17 @@ class Lock:
         self._fd = None
 
     def acquire(self) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        output = self.path.parent / self.path.name[1:-5]
+        check_output_parent(output)
         while True:
-            fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
+            except OSError as error:
+                if error.errno in _WRITE_ERRNOS:
+                    raise InputError(f"{self.path.parent}: cannot write in this folder "
+                                     f"({error.strerror or error}); choose an output where this user may "
+                                     "write") from None
+                raise
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
@@ -295,8 +330,7 @@ class StoreWriter:
         self.resumed = False
         if self.path.exists() and not force:
             raise InputError(f"{self.path}: output exists; pass --force to replace it, or choose another --out")
-        if not self.path.parent.exists():
-            raise InputError(f"{self.path.parent}: output folder does not exist")
+        check_output_parent(self.path)
         self.lock.acquire()
         try:
             if self.partial.exists():
@@ -349,7 +383,8 @@ class StoreWriter:
             fill_value = np.nan if np.dtype(dtype).kind == "f" else 0
         arr = self.group.create_array(name, shape=shape, dtype=dtype,
                                       chunks=chunks if chunks is not None else "auto",
-                                      fill_value=fill_value, compressors=compressors, overwrite=True)
+                                      fill_value=fill_value, compressors=_with_checksum(compressors, dtype),
+                                      overwrite=True)
         if data is not None:
             arr[...] = data
         return arr
@@ -364,7 +399,9 @@ class StoreWriter:
     # -- finishing ---------------------------------------------------------------------------------
     def commit(self) -> None:
         validate(self.group, self.kind, self.partial, complete_check=False)
-        self.group.attrs["soma_complete"] = True
+        # One write: a store is never complete without its record of what complete means
+        self.group.attrs.update({"soma_integrity": integrity_record(self.group, self.partial),
+                                 "soma_complete": True})
         if self.path.exists():
             aside = _sidecar(self.path, f"old-{uuid.uuid4().hex[:8]}")
             os.rename(self.path, aside)
@@ -428,8 +465,6 @@ def create_store(path, kind: str, *, force: bool = False, resume: bool = False, 
 
 
 def _read_root_attrs(path: Path) -> dict:
-    import json
-
     meta = path / "zarr.json"
     try:
         return json.loads(meta.read_text()).get("attributes", {}) or {}
@@ -437,11 +472,218 @@ def _read_root_attrs(path: Path) -> dict:
         return {}
 
 
+# -- integrity: checksummed chunks and the record of which chunks a finished store has -----------------------
+
+INTEGRITY_ATTR = "soma_integrity"
+INTEGRITY_VERSION = 1
+_ALL_PRESENT = "all"
+
+
+def _with_checksum(compressors, dtype):
+    """The bytes-to-bytes codecs `compressors` (as zarr's create_array takes them) with zarr's crc32c codec
+    last, so the checksum covers the bytes on disk."""
+    from zarr.codecs import Crc32cCodec
+    from zarr.core.array import default_compressors_v3
+
+    if isinstance(compressors, str) and compressors == "auto":
+        chosen = list(default_compressors_v3(np.dtype(dtype)))
+    elif compressors is None:
+        chosen = []
+    elif isinstance(compressors, (list, tuple)):
+        chosen = list(compressors)
+    else:
+        chosen = [compressors]
+    if not any(isinstance(codec, Crc32cCodec) for codec in chosen):
+        chosen.append(Crc32cCodec())
+    return tuple(chosen)
+
+
+def _has_checksum(arr) -> bool:
+    from zarr.codecs import Crc32cCodec
+
+    codecs = getattr(arr.metadata, "codecs", ())
+    return bool(codecs) and isinstance(codecs[-1], Crc32cCodec)
+
+
+def _arrays_below(group, prefix: str = ""):
+    """(path inside the store, array) of every array of `group` and its subgroups."""
+    for name, member in sorted(group.members(), key=lambda kv: kv[0]):
+        path = f"{prefix}{name}"
+        if hasattr(member, "members"):
+            yield from _arrays_below(member, path + "/")
+        else:
+            yield path, member
+
+
+def _chunk_key(path: str, coords) -> str:
+    return f"{path}/c" + "".join(f"/{int(c)}" for c in coords)
+
+
+def integrity_record(group, root: Path) -> dict:
+    """What a reader needs to know the store at `root` is whole: per array its chunk grid, whether its chunks
+    carry a crc32c, and which chunks exist ("all", or a zlib-compressed bit per chunk in C order, base64)."""
+    arrays = {}
+    for path, arr in _arrays_below(group):
+        grid = tuple(int(n) for n in arr.cdata_shape)
+        present = np.fromiter((os.path.isfile(root / _chunk_key(path, coords)) for coords in np.ndindex(*grid)),
+                              dtype=bool, count=int(np.prod(grid, dtype=np.int64)))
+        arrays[path] = {
+            "grid": list(grid),
+            "crc32c": _has_checksum(arr),
+            "n_chunks": int(present.sum()),
+            "present": _ALL_PRESENT if present.all() else
+            base64.b64encode(zlib.compress(np.packbits(present).tobytes())).decode("ascii"),
+        }
+    return {"version": INTEGRITY_VERSION, "arrays": arrays}
+
+
+@dataclass
+class _ArrayRecord:
+    grid: tuple[int, ...]
+    crc32c: bool
+    present: np.ndarray | None  # None: every chunk of the grid
+
+    def expects(self, coords: tuple[int, ...]) -> bool:
+        if len(coords) != len(self.grid) or any(not 0 <= c < n for c, n in zip(coords, self.grid)):
+            return False
+        if self.present is None:
+            return True
+        return bool(self.present[np.ravel_multi_index(coords, self.grid)]) if self.grid else bool(self.present[0])
+
+    def keys(self, path: str):
+        for coords in np.ndindex(*self.grid):
+            if self.expects(coords):
+                yield coords, _chunk_key(path, coords)
+
+
+def _parse_record(record, store_path: Path) -> dict[str, _ArrayRecord]:
+    damaged = InputError(f"{store_path}/zarr.json: its {INTEGRITY_ATTR} attribute is damaged; the store cannot be "
+                         "checked: rerun the command that made it")
+    if not isinstance(record, dict) or not isinstance(record.get("arrays"), dict):
+        raise damaged
+    if record.get("version") != INTEGRITY_VERSION:
+        raise InputError(f"{store_path}: integrity record version {record.get('version')!r}, this soma reads "
+                         f"{INTEGRITY_VERSION}; use the soma that wrote the store or rerun its command")
+    arrays = {}
+    try:
+        for path, entry in record["arrays"].items():
+            grid = tuple(int(n) for n in entry["grid"])
+            count = int(np.prod(grid, dtype=np.int64))
+            if entry["present"] == _ALL_PRESENT:
+                present = None
+            else:
+                bits = np.frombuffer(zlib.decompress(base64.b64decode(entry["present"])), dtype=np.uint8)
+                present = np.unpackbits(bits)[:count].astype(bool)
+                if present.size != count:
+                    raise ValueError("bitmap too short")
+            arrays[str(path)] = _ArrayRecord(grid, bool(entry["crc32c"]), present)
+    except (KeyError, TypeError, ValueError, zlib.error, base64.binascii.Error):
+        raise damaged from None
+    return arrays
+
+
+def _split_chunk_key(key: str) -> tuple[str, tuple[int, ...]] | None:
+    """'points/c/1/0/0' -> ('points', (1, 0, 0)); None for a key that is not a chunk's."""
+    if key.endswith("/c"):
+        return key[:-2], ()
+    head, sep, tail = key.rpartition("/c/")
+    if not sep:
+        return None
+    try:
+        return head, tuple(int(part) for part in tail.split("/"))
+    except ValueError:
+        return None
+
+
+def _rerun_hint() -> str:
+    return "the store is damaged: rerun the command that made it"
+
+
+def check_chunk_bytes(store_path: Path, key: str, data: bytes | memoryview | np.ndarray) -> None:
+    """InputError unless the chunk `key` (its bytes as stored) ends with the CRC-32C of the rest."""
+    import google_crc32c
+
+    array, _coords = _split_chunk_key(key) or (key, ())
+    view = memoryview(data).cast("B") if not isinstance(data, np.ndarray) else memoryview(data.reshape(-1).view(np.uint8))
+    if len(view) < 4:
+        raise InputError(f"{store_path}: array {array}: chunk {key} is truncated ({len(view)} bytes); "
+                         f"{_rerun_hint()}")
+    stored = int.from_bytes(bytes(view[-4:]), "little")
+    if google_crc32c.value(view[:-4]) != stored:
+        raise InputError(f"{store_path}: array {array}: chunk {key} fails its checksum (damaged or truncated); "
+                         f"{_rerun_hint()}")
+
+
+def _check_metadata_bytes(store_path: Path, key: str, data) -> None:
+    try:
+        json.loads(bytes(data))
+    except (ValueError, RecursionError) as error:
+        where = f"{store_path}/{key}"
+        raise InputError(f"{where}: not valid JSON ({' '.join(str(error).split())[:80]}); "
+                         f"{_rerun_hint()}") from None
+
+
+def _checked_store_class():
+    """CheckedStore, defined on first use so that importing this module does not import zarr."""
+    global _CheckedStore
+    if _CheckedStore is not None:
+        return _CheckedStore
+    from zarr.storage import LocalStore
+    from zarr.storage._local import _get
+
+    class CheckedStore(LocalStore):
+        """A read-only LocalStore that verifies what it reads against the store's integrity record: a recorded
+        chunk that is gone or fails its checksum, and metadata that is not JSON, raise InputError naming the
+        chunk (zarr itself would return the fill value for a missing chunk, silently)."""
+
+        def __init__(self, root, records: dict[str, _ArrayRecord] | None):
+            super().__init__(root, read_only=True)
+            self.records = records or {}
+            self.store_path = Path(root)
+
+        def _read(self, key: str, prototype, byte_range):
+            try:
+                buffer = _get(self.root / key, prototype, byte_range)
+            except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+                buffer = None
+            if key == "zarr.json" or key.endswith("/zarr.json"):
+                if buffer is not None:
+                    _check_metadata_bytes(self.store_path, key, buffer.as_numpy_array())
+                return buffer
+            parsed = _split_chunk_key(key)
+            record = self.records.get(parsed[0]) if parsed else None
+            if record is None:
+                return buffer
+            if buffer is None:
+                if record.expects(parsed[1]):
+                    raise InputError(f"{self.store_path}: array {parsed[0]}: chunk {key} is missing; "
+                                     f"{_rerun_hint()}")
+                return None
+            if record.crc32c and byte_range is None:
+                check_chunk_bytes(self.store_path, key, buffer.as_numpy_array())
+            return buffer
+
+        async def get(self, key, prototype=None, byte_range=None):
+            from zarr.core.buffer import default_buffer_prototype
+
+            if not self._is_open:
+                await self._open()
+            # in a thread, as LocalStore reads: the checksum of one chunk never holds up the others
+            return await asyncio.to_thread(self._read, key, prototype or default_buffer_prototype(), byte_range)
+
+    _CheckedStore = CheckedStore
+    return CheckedStore
+
+
+_CheckedStore = None
+
+
 @dataclass
 class Store:
     path: Path
     kind: str
     group: object
+    records: dict | None = None  # the integrity record, parsed; None: a store written before soma kept one
 
     @property
     def attrs(self) -> dict:
@@ -468,6 +710,10 @@ def open_store(path, kind: str | tuple[str, ...] | None = None) -> Store:
         raise InputError(f"{path}: no such store{hint}")
     if not (path / "zarr.json").is_file():
         raise InputError(f"{path}: not a zarr v3 store (no zarr.json)")
+    try:
+        _check_metadata_bytes(path, "zarr.json", (path / "zarr.json").read_bytes())
+    except OSError as error:
+        raise InputError(f"{path / 'zarr.json'}: cannot read: {error.strerror or error}") from None
     attrs = _read_root_attrs(path)
     found = attrs.get("soma_kind")
     if not isinstance(found, str):
@@ -477,13 +723,69 @@ def open_store(path, kind: str | tuple[str, ...] | None = None) -> Store:
         raise InputError(f"{path} is a {found!r} store, expected {' or '.join(repr(k) for k in kinds)}")
     if attrs.get("soma_complete") is not True:
         raise InputError(f"{path}: store is incomplete (its writer did not finish); rerun the command that makes it")
+    records = _parse_record(attrs[INTEGRITY_ATTR], path) if INTEGRITY_ATTR in attrs else None
     try:
-        group = zarr.open_group(zarr.storage.LocalStore(path, read_only=True), mode="r")
+        group = zarr.open_group(_checked_store_class()(path, records), mode="r")
+    except InputError:
+        raise
     except Exception as err:
         raise InputError(f"{path}: cannot open as zarr: {err}") from None
+    for name in records or ():
+        if not (path / name / "zarr.json").is_file():
+            raise InputError(f"{path}: array {name} is gone (no {name}/zarr.json); {_rerun_hint()}")
     if found in SCHEMAS:
         validate(group, found, path)
-    return Store(path, found, group)
+    return Store(path, found, group, records)
+
+
+def missing_chunks(store: Store) -> list[str]:
+    """Chunk keys the store's integrity record holds that are not on disk (a stat each, nothing read)."""
+    return [key for name, record in (store.records or {}).items() for _coords, key in record.keys(name)
+            if not os.path.isfile(store.path / key)]
+
+
+def verify_store(path) -> dict:
+    """Read every chunk of every array of the store at `path` and check it: present where the integrity record
+    says it must be, its CRC-32C when it has one, and (arrays without a checksum: stores written before soma
+    recorded integrity) that it decodes. InputError naming the first damaged chunk; else a summary."""
+    store = open_store(path)
+    store_path = Path(path)
+    checked = checksummed = decoded = size = 0
+    for name, arr in _arrays_below(store.group):
+        record = (store.records or {}).get(name)
+        if record is not None and record.crc32c:
+            for _coords, key in record.keys(name):
+                try:
+                    data = (store_path / key).read_bytes()
+                except FileNotFoundError:
+                    raise InputError(f"{store_path}: array {name}: chunk {key} is missing; {_rerun_hint()}") \
+                        from None
+                except OSError as error:
+                    raise InputError(f"{store_path / key}: cannot read: {error.strerror or error}") from None
+                check_chunk_bytes(store_path, key, data)
+                checked += 1
+                checksummed += 1
+                size += len(data)
+            continue
+        for coords in np.ndindex(*(int(n) for n in arr.cdata_shape)):
+            key = _chunk_key(name, coords)
+            if record is not None and record.expects(coords) and not os.path.isfile(store_path / key):
+                raise InputError(f"{store_path}: array {name}: chunk {key} is missing; {_rerun_hint()}")
+            if not os.path.isfile(store_path / key):
+                continue
+            try:
+                arr.get_block_selection(coords)
+            except InputError:
+                raise
+            except Exception as error:  # noqa: BLE001 - whatever the codec says, the chunk does not decode
+                reason = " ".join(str(error).split())[:80] or type(error).__name__
+                raise InputError(f"{store_path}: array {name}: chunk {key} does not decode ({reason}); "
+                                 f"{_rerun_hint()}") from None
+            checked += 1
+            decoded += 1
+            size += os.path.getsize(store_path / key)
+    return {"path": str(store_path), "kind": store.kind, "integrity_record": store.records is not None,
+            "chunks": checked, "checksummed_chunks": checksummed, "decoded_chunks": decoded, "bytes": size}
 
 
 def validate(group, kind: str, path: Path, *, complete_check: bool = True) -> None:

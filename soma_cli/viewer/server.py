@@ -9,6 +9,11 @@ legend; per layer and per individual muscle a visibility checkbox and an opacity
 (also a click on a muscle) that shows that muscle alone with its markers and the plot of its mean
 displacement over the motion; marker toggles.
 
+The page and its WebSocket are the same origin. On a loopback address every HTTP request and every WebSocket
+handshake must name that address in its Host header and, when it sends an Origin, come from the page's own
+origin (403 otherwise, before viser sees the request), as soma annotate --serve does: a web page elsewhere, or
+one whose host name resolves to 127.0.0.1 (DNS rebinding), cannot open the socket and read the meshes.
+
 Only visible meshes are re-encoded when the frame changes; a hidden one is brought up to date when it is
 shown. Every change of state runs under one lock: viser calls the callbacks from its thread pool, playback
 runs in its own thread.
@@ -16,12 +21,15 @@ runs in its own thread.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from dataclasses import dataclass
+from http import HTTPStatus
 
 import numpy as np
 
+from soma_cli.errors import InputError
 from soma_cli.viewer.colors import MODES, colour_bar, diverging_colors, legend_markdown, signed_values
 from soma_cli.viewer.frames import Frame, ViewerData
 from soma_cli.viewer.glb import mesh_glb
@@ -62,11 +70,60 @@ def node_name(muscle: str) -> str:
     return "/muscles/" + muscle.replace("/", "_")
 
 
+_serve_patch_lock = threading.Lock()
+
+
+def request_refusal(host: str, port: int, headers) -> str | None:
+    """Why a request with these headers to a server bound to `host`:`port` is refused (None: it is not).
+    Only on loopback addresses, as soma annotate --serve: there the Host header must be one of the server's
+    own names and an Origin, when sent, the page's own."""
+    from soma_cli.web.annotate_server import is_loopback
+
+    if not is_loopback(host):
+        return None
+    shown = f"[{host}]" if ":" in host else host
+    allowed = {f"{name}:{port}" for name in ("127.0.0.1", "localhost", "[::1]", shown.lower())}
+    sent = (headers.get("Host") or "").lower()
+    if sent not in allowed:
+        return f"Host {sent!r} is not this server's address http://{shown}:{port}/"
+    origin = headers.get("Origin")
+    if origin is not None and origin.lower() != f"http://{sent}":
+        return f"requests from {origin!r} are refused"
+    return None
+
+
+@contextlib.contextmanager
+def _guarded_serve(host: str):
+    """While viser starts its server: websockets' serve() with `request_refusal` run before viser's own
+    process_request, on the HTTP requests and the WebSocket handshakes alike. viser has no hook for it, and
+    serve() is looked up when the server starts, so it is swapped for that moment (one viewer at a time)."""
+    import websockets.asyncio.server as ws_server
+
+    original = ws_server.serve
+
+    def serve(*args, process_request=None, **kwargs):
+        def guard(connection, request):
+            port = int(connection.local_address[1])
+            reason = request_refusal(host, port, request.headers)
+            if reason is not None:
+                return connection.respond(HTTPStatus.FORBIDDEN, reason + "\n")
+            return process_request(connection, request) if process_request is not None else None
+
+        return original(*args, process_request=guard, **kwargs)
+
+    with _serve_patch_lock:
+        ws_server.serve = serve
+        try:
+            yield
+        finally:
+            ws_server.serve = original
+
+
 class Viewer:
     """A viser server showing `data` (ViewerData). host/port as viser takes them (port 0: a free one);
     scale_m: a fixed colour scale in metres (None: from the data); up: the world's up axis."""
 
-    def __init__(self, data: ViewerData, *, host: str = "127.0.0.1", port: int = 8080, scale_m: float | None = None,
+    def __init__(self, data: ViewerData, *, host: str = "127.0.0.1", port: int = 0, scale_m: float | None = None,
                  up: str = "+y", title: str | None = None):
         import rich
         import viser
@@ -89,9 +146,14 @@ class Viewer:
         self._current: Frame | None = None
         self._play_origin = (time.monotonic(), 0)
         self._stop = threading.Event()
-        self.server = viser.ViserServer(host=host, port=port, label=title or f"soma view: {data.path.name}",
-                                        verbose=False)
+        with _guarded_serve(host):
+            self.server = viser.ViserServer(host=host, port=port, label=title or f"soma view: {data.path.name}",
+                                            verbose=False)
         self.host, self.port = host, int(self.server.get_port())
+        if port and self.port != port:
+            # viser moves to the next free port on its own; a port asked for is the one the user will open
+            self.server.stop()
+            raise InputError(f"--port {port}: already in use; choose another port or 0 for a free one")
         centre, side = data.extent()
         self.side = side
         self._set_camera(centre, side, up)
