@@ -9,7 +9,13 @@ Training checkpoint (one folder per completed epoch, see training.py):
     weights.safetensors   the model state dict
     optimizer.safetensors every tensor of the Adam state, keys "state.<param index>.<name>"
     optimizer.json        the rest of the optimizer state dict (param groups, non-tensor entries)
-    state.json            completed epochs, loss history, hyper-parameters, the ModelConfig
+    state.json            completed epochs, loss history, hyper-parameters, the ModelConfig, and the sha256 of
+                          the two safetensors files (written last: its presence marks the checkpoint complete)
+
+config.json records the sha256 of weights.safetensors ("weights_sha256", beside the ModelConfig's fields):
+loading refuses weights whose bytes are not the ones written (a flipped bit, a truncated copy, a file from
+another model). Folders written before soma recorded it load without the check, with a warning. Files are
+written with the permissions the umask gives, as every other output.
 
 A pickle anywhere (weights.pt, a renamed pickle, a wrong-shaped tensor) is refused with InputError before
 anything is built from it.
@@ -190,15 +196,34 @@ def build_model(config: ModelConfig, seed: int | None = None):
 # ---------------------------------------------------------------------------------------------------------
 # small file helpers (atomic replace, JSON, safetensors)
 
+WEIGHTS_DIGEST_KEY = "weights_sha256"  # in config.json, beside the ModelConfig's fields
+CHECKPOINT_DIGESTS_KEY = "sha256"  # in a checkpoint's state.json: file name -> digest
 
-def _write_atomic(path: Path, write) -> None:
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    """`data` to a temporary beside `path`, then renamed over it. Plain open(): the file's mode follows the
+    umask (safetensors' own writer creates 0600 files, unreadable to the other users of a shared model).
+    A write the file system refuses (full disk, no permission) is the user's to fix: InputError."""
+    import errno
+
     tmp = path.with_name(f".{path.name}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as stream:
+            stream.write(data)
+        os.replace(tmp, path)
+    except OSError as error:
+        tmp.unlink(missing_ok=True)
+        if error.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+            raise InputError(f"{path}: cannot write: {error.strerror or error}; free space or choose another "
+                             "output") from None
+        if error.errno in (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR, errno.ENOENT):
+            raise InputError(f"{path}: cannot write: {error.strerror or error}; choose an output where this "
+                             "user may write") from None
+        raise
 
 
 def _write_json(path: Path, data) -> None:
-    _write_atomic(path, lambda p: p.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n"))
+    _write_atomic(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
 
 
 def _read_json(path: Path):
@@ -214,17 +239,48 @@ def _read_json(path: Path):
         raise InputError(f"{path}: not valid JSON: {' '.join(str(err).split())[:120]}") from None
 
 
-def _save_tensors(path: Path, tensors: dict) -> None:
-    from safetensors.torch import save_file
+def _save_tensors(path: Path, tensors: dict) -> str:
+    """Write `tensors` as safetensors -> the sha256 hex digest of the file written."""
+    from safetensors.torch import save
 
     clean = {k: v.detach().to("cpu").contiguous().clone() for k, v in tensors.items()}
-    _write_atomic(path, lambda p: save_file(clean, str(p)))
+    data = save(clean)
+    _write_atomic(path, data)
+    return hashlib.sha256(data).hexdigest()
 
 
-def _load_tensors(path: Path) -> dict:
-    """safetensors file -> {name: cpu tensor}; anything else (a pickle, a truncated file) -> InputError."""
+def _read_digests(value, source: Path, names) -> dict[str, str] | None:
+    """A recorded {file: sha256} (or one digest for names[0]) after checking its form; None when absent."""
+    if value is None:
+        return None
+    if isinstance(value, str):
+        value = {names[0]: value}
+    if not (isinstance(value, dict) and all(isinstance(value.get(n), str) and len(value[n]) == 64
+                                            and all(c in "0123456789abcdef" for c in value[n]) for n in names)):
+        raise InputError(f"{source}: the recorded sha256 of {' and '.join(names)} is not a sha256 hex digest; "
+                         "restore the file or retrain the model")
+    return {n: value[n] for n in names}
+
+
+def _check_digest(path: Path, data: bytes, expected: str | None, recorded_in: Path) -> None:
+    if expected is None:
+        return
+    found = hashlib.sha256(data).hexdigest()
+    if found != expected:
+        raise InputError(f"{path}: its sha256 ({found[:12]}) is not the one {recorded_in.name} records "
+                         f"({expected[:12]}): the file is damaged or was replaced; restore it or retrain the model")
+
+
+_BYTES = object()  # key under which _load_tensors(keep_bytes=True) leaves the file's bytes
+
+
+def _load_tensors(path: Path, expected_sha256: str | None = None, recorded_in: Path | None = None,
+                  keep_bytes: bool = False) -> dict:
+    """safetensors file -> {name: cpu tensor}; anything else (a pickle, a truncated file) -> InputError.
+    With `expected_sha256`, bytes that are not the recorded ones are refused too (after the tensors parse, so a
+    file that is not safetensors at all is called that)."""
     from safetensors import SafetensorError
-    from safetensors.torch import load_file
+    from safetensors.torch import load
 
     if not path.is_file():
         folder = path.parent
@@ -234,11 +290,16 @@ def _load_tensors(path: Path) -> dict:
                 "(it can run code)") if pickles else ""
         raise InputError(f"{path}: missing{hint}")
     try:
-        return load_file(str(path))
+        data = path.read_bytes()
+        tensors = load(data)
     except (SafetensorError, OSError, ValueError, RuntimeError) as err:
         first = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise InputError(f"{path}: not a readable safetensors file ({first}); soma loads weights only from "
                          "safetensors and never unpickles") from None
+    _check_digest(path, data, expected_sha256, recorded_in or path.parent / CONFIG_FILE)
+    if keep_bytes:
+        tensors[_BYTES] = data
+    return tensors
 
 
 def _load_state_dict(module, tensors: dict, path: Path) -> None:
@@ -271,33 +332,54 @@ def save_model(directory, model, config: ModelConfig) -> Path:
     """Write config.json and weights.safetensors into `directory` (created if needed); returns it."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    _save_tensors(directory / WEIGHTS_FILE, model.state_dict())
-    _write_json(directory / CONFIG_FILE, config.to_dict())
+    digest = _save_tensors(directory / WEIGHTS_FILE, model.state_dict())
+    _write_json(directory / CONFIG_FILE, {**config.to_dict(), WEIGHTS_DIGEST_KEY: digest})
     return directory
 
 
-def load_config(directory) -> ModelConfig:
+def _read_config(directory) -> tuple[ModelConfig, str | None]:
+    """(config, the recorded sha256 of the weights or None for a folder written before soma recorded it)."""
     directory = Path(directory)
     if not directory.is_dir():
         raise InputError(f"{directory}: no such model folder")
     path = directory / CONFIG_FILE
-    return ModelConfig.from_dict(_read_json(path), str(path))
+    data = _read_json(path)
+    digest = None
+    if isinstance(data, dict) and WEIGHTS_DIGEST_KEY in data:
+        data = dict(data)
+        digests = _read_digests(data.pop(WEIGHTS_DIGEST_KEY), path, [WEIGHTS_FILE])
+        digest = digests[WEIGHTS_FILE]
+    return ModelConfig.from_dict(data, str(path)), digest
+
+
+def load_config(directory) -> ModelConfig:
+    return _read_config(directory)[0]
 
 
 def load_model(directory, device="cpu"):
     """Read a model folder -> (SomaModel in eval mode on `device`, ModelConfig). Raises InputError on any
-    problem: missing or invalid config, weights that are not safetensors, or tensors that do not fit."""
+    problem: missing or invalid config, weights that are not safetensors, tensors that do not fit, or weights
+    whose sha256 is not the one config.json records."""
     import torch
 
+    from soma_cli.runtime import log
+
     directory = Path(directory)
-    config = load_config(directory)
+    config, digest = _read_config(directory)
     path = directory / WEIGHTS_FILE
-    tensors = _load_tensors(path)
+    if digest is None:
+        log.warn(f"{directory / CONFIG_FILE}: records no sha256 of {WEIGHTS_FILE} (written by an older soma), so "
+                 "the weights cannot be checked; retrain or re-save the model to record it")
+    tensors = _load_tensors(path, keep_bytes=True)
+    data = tensors.pop(_BYTES)
     # The tensors are checked against a model without storage first: a config that asks for a huge network
-    # next to small weights is refused before anything of its size is allocated.
+    # next to small weights is refused before anything of its size is allocated. The digest after the shapes:
+    # weights of another model are then called that, not merely "damaged".
     with torch.device("meta"):
         shapes_only = build_model(config)
     _check_tensors(shapes_only, tensors, path)
+    _check_digest(path, data, digest, directory / CONFIG_FILE)
+    del data
     model = build_model(config)
     _load_state_dict(model, tensors, path)
     return model.to(device).eval(), config
@@ -321,11 +403,12 @@ def save_training_checkpoint(directory, model, optimizer, state: dict) -> Path:
                 tensors[f"state.{index}.{key}"] = value
             else:
                 other.setdefault(str(index), {})[key] = value
-    _save_tensors(directory / WEIGHTS_FILE, model.state_dict())
-    _save_tensors(directory / OPTIMIZER_TENSORS_FILE, tensors)
+    digests = {WEIGHTS_FILE: _save_tensors(directory / WEIGHTS_FILE, model.state_dict()),
+               OPTIMIZER_TENSORS_FILE: _save_tensors(directory / OPTIMIZER_TENSORS_FILE, tensors)}
     _write_json(directory / OPTIMIZER_JSON_FILE, {"param_groups": optimizer_state["param_groups"],
                                                   "state_values": other})
-    _write_json(directory / STATE_FILE, state)  # last: its presence marks the checkpoint complete
+    # last: its presence marks the checkpoint complete
+    _write_json(directory / STATE_FILE, {**state, CHECKPOINT_DIGESTS_KEY: digests})
     return directory
 
 
@@ -342,8 +425,12 @@ def load_training_checkpoint(directory, model, optimizer) -> dict:
     """Restore model and optimizer from a checkpoint folder in place; returns its state.json contents."""
     directory = Path(directory)
     state = read_training_state(directory)
-    _load_state_dict(model, _load_tensors(directory / WEIGHTS_FILE), directory / WEIGHTS_FILE)
-    tensors = _load_tensors(directory / OPTIMIZER_TENSORS_FILE)
+    recorded = _read_digests(state.get(CHECKPOINT_DIGESTS_KEY), directory / STATE_FILE,
+                             [WEIGHTS_FILE, OPTIMIZER_TENSORS_FILE]) or {}
+    _load_state_dict(model, _load_tensors(directory / WEIGHTS_FILE, recorded.get(WEIGHTS_FILE),
+                                          directory / STATE_FILE), directory / WEIGHTS_FILE)
+    tensors = _load_tensors(directory / OPTIMIZER_TENSORS_FILE, recorded.get(OPTIMIZER_TENSORS_FILE),
+                            directory / STATE_FILE)
     meta = _read_json(directory / OPTIMIZER_JSON_FILE)
     path = directory / OPTIMIZER_TENSORS_FILE
     params = [p for group in optimizer.param_groups for p in group["params"]]
