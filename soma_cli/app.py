@@ -26,6 +26,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("detect", "detect", "detect"),
     ("triangulate", "triangulate", "triangulate"),
     ("filter", "filter", "filter"),
+    ("import", "import_markers", "import_markers"),
     ("annotate", "annotate", "annotate"),
     ("bind", "bind", "bind"),
     ("residuals", "residuals", "residuals"),
@@ -73,6 +74,46 @@ for _name, _module, _func in COMMANDS:
     _mod = importlib.import_module(f"soma_cli.commands.{_module}")
     app.command(_name)(getattr(_mod, _func))
 
+_export = importlib.import_module("soma_cli.commands.export")
+_AXES = ("x", "y", "z")
+_BVH_UNITS = ("mm", "cm", "dm", "m", "in")
+# The values tab completion offers for an option, per (command, option). The values stay in the modules that
+# check them; those of torch and the synth are written out here (completion must not load them) and a test
+# compares them with the modules' (tests/test_interchange.py).
+VALUE_COMPLETIONS: dict[tuple[str, str], tuple[str, ...]] = {
+    ("train", "--arch"): ("linear", "mlp", "unet"),
+    **{(command, "--device"): ("auto", "cpu", "cuda") for command in ("train", "infer", "eval", "export", "figure",
+                                                                     "view")},
+    ("synth", "--preset"): ("tiny", "demo", "studio"),
+    ("export", "--format"): _export.FORMATS + _export.MARKER_FORMATS,
+    ("export", "--layer"): _export.LAYERS,
+    ("figure", "--layer"): ("skin", "muscle", "bone", "muscles"),
+    ("figure", "--view"): ("front-quarter", "front", "left", "back", "back-quarter", "right"),
+    ("figure", "--pose"): ("posed", "bind"),
+    ("export", "--up"): _AXES, ("import", "--up"): _AXES,
+    ("export", "--source-up"): _AXES, ("export", "--subject-up"): _AXES,
+    ("export", "--units"): ("m", "cm", "mm"),
+    **{(command, "--bvh-units"): _BVH_UNITS for command in ("bind", "residuals", "infer", "export", "figure", "view")},
+}
+
+
+def _offer(values: tuple[str, ...]):
+    def shell_complete(ctx, incomplete: str):
+        from click.shell_completion import CompletionItem
+
+        return [CompletionItem(value) for value in values if value.startswith(incomplete)]
+    return shell_complete
+
+
+def add_value_completion(command) -> None:
+    """Give the options of VALUE_COMPLETIONS their values for shell completion (the click `command` tree)."""
+    for name, sub in getattr(command, "commands", {}).items():
+        for param in sub.params:
+            for option in getattr(param, "opts", []):
+                values = VALUE_COMPLETIONS.get((name, option))
+                if values:
+                    param.shell_complete = _offer(values)
+
 
 def main(argv: list[str] | None = None) -> None:
     """Run the CLI and exit with soma's exit codes (0 ok, 1 compute failure, 2 bad input, 130 interrupted)."""
@@ -80,6 +121,7 @@ def main(argv: list[str] | None = None) -> None:
     limit_malloc_arenas()  # before zarr's threads start: see soma_cli.runtime.memory
     debug = "--debug" in args or os.environ.get("SOMA_DEBUG") == "1"
     command = typer.main.get_command(app)
+    add_value_completion(command)
     try:
         rc = command.main(args=args, prog_name="soma", standalone_mode=False)
         code = rc if isinstance(rc, int) else 0

@@ -22,6 +22,8 @@ from soma_cli.runtime import log
 
 LAYERS = ("skin", "muscle", "bone", "muscles")
 FORMATS = ("obj", "ply", "pc2", "glb", "png", "mp4")
+MARKER_FORMATS = ("trc", "c3d", "csv")  # of a tracks store (formats.markers)
+DEFAULT_MARKER_UNITS = {"trc": "m", "c3d": "mm", "csv": "m"}
 DEFAULT_CHUNK_FRAMES = 128
 DEFAULT_COLOR_SCALE_MM = 10.0
 DEFAULT_SIZE = "480x640"
@@ -30,19 +32,34 @@ UP_AXES = ("x", "y", "z")
 
 def export(
     predictions: Optional[Path] = typer.Argument(
-        None, metavar="PREDICTIONS", show_default=False,
-        help="A predictions store (soma infer). Omitted without --model: the last predictions manifest line on "
-             "stdin."),
-    out: Path = typer.Option(..., "--out", "-o", metavar="DIR", show_default=False,
-                             help="The folder to write (it must not exist, unless --force)."),
-    fmt: str = typer.Option(
-        "obj", "--format", "-f", metavar="FORMAT",
+        None, metavar="PREDICTIONS|TRACKS", show_default=False,
+        help="A predictions store (soma infer), or a tracks store (soma triangulate, filter or import) for -f "
+             "trc, c3d or csv. Omitted without --model: the last predictions (tracks, for those formats) "
+             "manifest line on stdin."),
+    out: Path = typer.Option(..., "--out", "-o", metavar="DIR|FILE", show_default=False,
+                             help="The folder to write; for trc, c3d and csv the file (it must not exist, unless "
+                                  "--force)."),
+    fmt: Optional[str] = typer.Option(
+        None, "--format", "-f", metavar="FORMAT", show_default="obj; trc for a tracks store",
         help="obj or ply (one mesh file per frame and layer), pc2 (a point cache per layer), glb (one file, "
-             "every layer animated), png (images) or mp4 (a video per view)."),
+             "every layer animated), png (images) or mp4 (a video per view); of a tracks store: trc (OpenSim, "
+             "Pose2Sim), c3d (Vicon, Qualisys, OpenSim) or csv, one marker file."),
     layers: Optional[List[str]] = typer.Option(
         None, "--layer", "-l", metavar="LAYER", show_default=False,
-        help="skin, muscle, bone or muscles (the individual muscles, all in one mesh); repeat for several. "
-             "Default: skin."),
+        help="skin, muscle, bone or muscles (the individual muscles, in one mesh as named parts, or one file "
+             "each with --split); repeat for several. Default: skin."),
+    split: bool = typer.Option(
+        False, "--split",
+        help="With obj or ply and the muscles layer: one file per muscle and frame (muscles_NAME_F.obj) instead "
+             "of one file whose parts are named."),
+    up: Optional[str] = typer.Option(
+        None, "--up", metavar="x|y|z", show_default=False,
+        help="The up axis of the input's world. Tracks: turned onto TRC's Y (default: the store's up_axis, else "
+             "y); C3D and CSV keep the world axes and state it. Meshes: stated in the files' headers (default: "
+             "y, soma synth's world; with --retarget, --subject-up)."),
+    units: Optional[str] = typer.Option(
+        None, "--units", metavar="m|cm|mm", show_default=False,
+        help="For trc, c3d and csv: the units of the file. Default: m for trc and csv, mm for c3d."),
     colors: bool = typer.Option(
         False, "--colors",
         help="Colour vertices by their canonical displacement along the bind layer's outward normal: blue "
@@ -100,18 +117,33 @@ def export(
                                help="With --model: where to run; auto = cuda when a GPU is available."),
     force: bool = typer.Option(False, "--force", help="Replace the output folder if it exists."),
 ) -> None:
-    """Write predicted layers as files for graphics tools, or render them.
+    """Write predicted layers as files for graphics tools, or render them; or a tracks store's markers.
 
     Input: a predictions store (soma infer), or --model MODEL --motion MOTION.bvh to predict and export in
     one go (what soma infer then soma export do, without the store in between). The motion is read and
     predicted --chunk-frames frames at a time and every frame written as it comes, so memory does not grow
     with the length of the motion.
 
+    Markers (a tracks store of soma triangulate, filter or import; -f trc, c3d or csv, trc by default):
+    one file -o FILE with every landmark as a marker, named by the store's landmark_names (soma import's)
+    or Lk for landmark k, at the store's frame rate (divided by the --frames step). trc is OpenSim's
+    format, Y up as Pose2Sim writes it: the world's up axis (--up; default the store's up_axis, else y)
+    is turned onto Y by a cyclic permutation of the axes (up z: TRC X Y Z = world y z x), in metres
+    (--units), a missing marker three empty fields. c3d (through ezc3d) keeps the world axes and names
+    the up axis in POINT:Y_SCREEN, in millimetres by default, a missing point with residual -1. csv keeps
+    the world axes, with "#" lines saying source, units, axes and rate. Layouts in soma-formats(5),
+    "Marker files".
+
     Formats (the files are listed in soma-formats(5), "Export folders"; export.json in the folder says
     what was written):
 
     - obj, ply: LAYER_FFFFFF.obj or .ply per frame (F the frame number), the store's vertex order, vertex
-      normals of the posed mesh; with --colors vertex colours.
+      normals of the posed mesh; with --colors vertex colours. Each file starts with comments saying the
+      layer, frame, source, units (metres) and up axis (--up). The individual muscles (--layer muscles)
+      are named parts: in OBJ an `o NAME` and a `g NAME` line before each muscle's faces (Blender, Maya
+      and trimesh make one object each); in PLY a face property `part` (the muscle's index) and a
+      comment `part K NAME` per muscle; with --split one file per muscle instead,
+      muscles_NAME_FFFFFF.obj or .ply, holding that muscle's vertices and faces alone.
     - pc2: LAYER.pc2, a Point Cache 2 file of all frames, and LAYER.obj, the first frame, to apply it to.
     - glb: motion.glb, one binary glTF 2.0 file holding every chosen layer as one node per frame (each
       with its own mesh, POSITION, NORMAL and with --colors COLOR_0; indices shared), shown one at a time
@@ -154,9 +186,31 @@ def export(
     from soma_cli.formats.output_folder import OutputFolder
 
     # 1. Options: every check before any work.
-    fmt = fmt.lower()
-    if fmt not in FORMATS:
-        raise InputError(f"--format {fmt!r}: not one of {', '.join(FORMATS)}")
+    if fmt is not None:
+        fmt = fmt.lower()
+        if fmt not in FORMATS + MARKER_FORMATS:
+            raise InputError(f"--format {fmt!r}: not one of {', '.join(FORMATS + MARKER_FORMATS)}")
+    if model_dir is not None and fmt in MARKER_FORMATS:
+        raise InputError(f"--format {fmt} writes the markers of a tracks store; --model and --motion are for the "
+                         "mesh formats")
+    if model_dir is None and (fmt is None or fmt in MARKER_FORMATS):
+        kinds = ("tracks",) if fmt in MARKER_FORMATS else ("predictions", "tracks")
+        path = input_path(predictions, kinds, "tracks store" if fmt else "predictions or tracks store")
+        if fmt in MARKER_FORMATS or _store_kind(path) == "tracks":
+            given = [name for name, value in (("--layer", layers), ("--colors", colors), ("--split", split),
+                                              ("--cameras", cameras), ("--view", views), ("--motion", motion),
+                                              ("--retarget", retarget), ("--joint-map", joint_map)) if value]
+            if given:
+                raise InputError(f"{given[0]} is for the mesh formats of a predictions store; a tracks store "
+                                 "exports its landmarks (-f trc, c3d or csv)")
+            _export_markers(path, out, fmt or "trc", up, units, frames, force, chunk_frames)
+            return
+        predictions = path
+    fmt = fmt or "obj"
+    if units is not None:
+        raise InputError("--units is for -f trc, c3d or csv (the markers of a tracks store)")
+    if split and (fmt not in ("obj", "ply") or "muscles" not in (layers or [])):
+        raise InputError("--split writes one file per muscle: it needs -f obj or ply and --layer muscles")
     chosen = list(dict.fromkeys(layers or ["skin"]))
     unknown = [name for name in chosen if name not in LAYERS]
     if unknown:
@@ -170,9 +224,10 @@ def export(
         raise InputError("--model needs --motion MOTION.bvh, the motion to predict")
     if joint_map is not None and not retarget:
         raise InputError("--joint-map is for --retarget; add --retarget")
-    for name, axis in (("--source-up", source_up), ("--subject-up", subject_up)):
+    for name, axis in (("--source-up", source_up), ("--subject-up", subject_up), ("--up", up or "y")):
         if axis.lower() not in UP_AXES:
             raise InputError(f"{name} {axis!r}: not an axis; use x, y or z")
+    mesh_up = (up or subject_up).lower()
     if fmt not in ("png", "mp4") and (cameras is not None or views):
         raise InputError("--cameras and --view are for --format png or mp4")
     if views and cameras is None:
@@ -201,11 +256,14 @@ def export(
     faces = {name: topology.faces[name] for name in chosen}
     counts = {name: topology.n_vertices[name] for name in chosen}
     step = selection.step
+    parts = {"muscles": _muscle_parts(topology)} if "muscles" in chosen else {}
+    header = _mesh_header(source.description, mesh_up)
     with folder:
         if fmt in ("obj", "ply"):
-            sink = mesh_export.MeshSequence(folder.partial, fmt, faces)
+            sink = mesh_export.MeshSequence(folder.partial, fmt, faces, parts=parts, split=split, header=header)
         elif fmt == "pc2":
-            sink = mesh_export.PointCacheSequence(folder.partial, faces, counts, selection.start, step)
+            sink = mesh_export.PointCacheSequence(folder.partial, faces, counts, selection.start, step, parts=parts,
+                                                  header=header)
         elif fmt == "glb":
             sink = mesh_export.GlbSequence(folder.partial, faces, counts, source.fps, colors, LAYER_COLOURS)
         else:
@@ -229,10 +287,10 @@ def export(
             sink.abort()
             raise
         record = {"format": fmt, "layers": {name: {"vertices": counts[name], "faces": int(len(faces[name])),
-                                                   "files": _file_pattern(fmt, name)} for name in chosen},
+                                                   "files": _file_pattern(fmt, name, split)} for name in chosen},
                   "frames": {"first": selection[0], "last": selection[-1], "step": selection.step,
                              "count": len(selection)}, "fps": source.fps, "colors": bool(colors),
-                  "color_scale_mm": float(color_scale), "source": source.description,
+                  "color_scale_mm": float(color_scale), "source": source.description, "up": mesh_up,
                   "muscles": [{"name": n, "vertices": [a, b]} for n, a, b in topology.muscle_ranges]
                   if "muscles" in chosen else []}
         if source.retarget_report is not None:
@@ -295,9 +353,123 @@ def _views(path: Path, names: Optional[List[str]]) -> dict:
     return {name: rig[rig.index(name)] for name in chosen}
 
 
-def _file_pattern(fmt: str, layer: str) -> str:
+def _file_pattern(fmt: str, layer: str, split: bool = False) -> str:
+    if split and layer == "muscles":
+        return f"{layer}_NAME_FFFFFF.{fmt}"
     return {"obj": f"{layer}_FFFFFF.obj", "ply": f"{layer}_FFFFFF.ply", "pc2": f"{layer}.pc2", "glb": "motion.glb",
             "png": "VIEW_FFFFFF.png", "mp4": "VIEW.mp4"}[fmt]
+
+
+def _mesh_header(description: dict, up: str):
+    """header(layer, frame) -> the comment lines at the top of every exported mesh file."""
+    from soma_cli import __version__
+
+    source = "; ".join(f"{key} {value}" for key, value in description.items())
+
+    def header(layer: str, frame: int) -> list[str]:
+        return [f"soma {__version__} export: {layer}, frame {frame}, from {source}",
+                f"units: metres; up axis: {up} (the subject's world); vertex order: the predictions store's"]
+    return header
+
+
+def _muscle_parts(topology) -> list:
+    """[(name, first vertex, end vertex, first face, end face)] of the individual muscles, whose faces are
+    concatenated in muscle order (Topology.faces["muscles"])."""
+    import numpy as np
+
+    faces = topology.faces["muscles"]
+    starts = np.asarray([first for _, first, _ in topology.muscle_ranges], np.int64)
+    owner = np.searchsorted(starts, faces[:, 0], side="right") - 1 if len(faces) else np.zeros(0, np.int64)
+    return [(name, first, end, int(np.searchsorted(owner, k, "left")), int(np.searchsorted(owner, k, "right")))
+            for k, (name, first, end) in enumerate(topology.muscle_ranges)]
+
+
+def _store_kind(path: Path) -> str:
+    from soma_cli.formats.store import open_store
+
+    return open_store(path, ("predictions", "tracks")).kind
+
+
+def _export_markers(path: Path, out: Path, fmt: str, up: Optional[str], units: Optional[str],
+                    frames: Optional[str], force: bool, chunk_frames: int) -> None:
+    """The landmarks of the tracks store at `path` as one TRC, C3D or CSV file `out` (formats.markers)."""
+    import math
+
+    import numpy as np
+
+    from soma_cli import __version__
+    from soma_cli.formats import markers
+    from soma_cli.formats.manifest import emit
+    from soma_cli.formats.store import open_store
+
+    store = open_store(path, "tracks")
+    attrs = store.attrs
+    n_frames, n_landmarks = store["points"].shape[:2]
+    fps = attrs.get("fps")
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
+        raise InputError(f"{path}: its fps attribute ({fps!r}) is not a frame rate; rerun the command that made it")
+    if n_landmarks == 0:
+        raise InputError(f"{path}: holds no landmarks; nothing to export")
+    recorded_up = attrs.get("up_axis")
+    world_up = markers.check_up(up) if up is not None else \
+        recorded_up if recorded_up in markers.UP_AXES else markers.DEFAULT_UP
+    unit = markers.check_units(units) if units is not None else DEFAULT_MARKER_UNITS[fmt]
+    scale = 1.0 / markers.UNITS_M[unit]
+    selection = _frame_range(frames, n_frames)
+    if len(selection) == 0:
+        raise InputError(f"--frames {frames}: selects none of the {n_frames} frames")
+    names = markers.landmark_names(attrs, n_landmarks)
+    first = attrs.get("first_frame_number", 1)
+    first = first if isinstance(first, int) and not isinstance(first, bool) else 1
+    start = attrs.get("start_time_s", 0.0)
+    start = float(start) if isinstance(start, (int, float)) and not isinstance(start, bool) else 0.0
+    rate = float(fps) / selection.step
+    axes = f"Y up (world up {world_up}: {markers.axes_text(world_up)})" if fmt == "trc" else \
+        f"world axes x y z, up {world_up}"
+
+    def blocks():
+        """(frame numbers, times, points (k, L, 3) in the file's axes and units) per chunk of chosen frames."""
+        for at in range(0, len(selection), chunk_frames):
+            wanted = np.asarray(selection[at:at + chunk_frames], np.int64)
+            if selection.step == 1:
+                block = np.asarray(store["points"][int(wanted[0]):int(wanted[-1]) + 1], np.float64)
+            else:  # only the chosen frames are read, not the ones between them
+                block = np.asarray(store["points"].oindex[wanted], np.float64)
+            block[~np.isfinite(block).all(axis=2)] = np.nan
+            if fmt == "trc":
+                block = markers.world_to_yup(block, world_up)
+            yield first + wanted, start + wanted / float(fps), block * scale
+
+    with markers.OutputFile(out, force=force, suffix=".c3d" if fmt == "c3d" else "") as partial:
+        if fmt == "c3d":
+            from soma_cli.formats.c3d import write_c3d
+
+            points = np.concatenate([block for _, _, block in blocks()])
+            write_c3d(partial, names, points, rate=rate, units=unit, first_frame=first + selection.start,
+                      up=world_up, source=str(path))
+        else:
+            with open(partial, "w", encoding="utf-8", newline="\n") as stream:
+                if fmt == "trc":
+                    from soma_cli.formats.trc import TrcWriter
+
+                    note = (f"soma {__version__} export of {path}: units {unit}, {axes}, {rate:.9g} Hz, "
+                            "empty fields = missing")
+                    writer = TrcWriter(stream, names, file_name=out.name, rate=rate, n_frames=len(selection),
+                                       units=unit, first_frame=first + selection.start, note=note)
+                    for numbers, times, block in blocks():
+                        for number, time, points in zip(numbers.tolist(), times.tolist(), block):
+                            writer.add(number, time, points)
+                else:
+                    header = [f"soma {__version__} export of the tracks store {path}",
+                              f"units: {unit}; axes: {axes} (the tracks' world frame)",
+                              f"frame rate: {rate:.9g} Hz; frame: the frame number, time_s: seconds",
+                              "a missing marker: three empty fields"]
+                    rows = ((number, time, points) for numbers, times, block in blocks()
+                            for number, time, points in zip(numbers.tolist(), times.tolist(), block))
+                    markers.write_csv(stream, names, rows, header)
+    log.info(f"{out}: {n_landmarks} markers, {len(selection)} frames at {rate:.6g} Hz, {unit}, "
+             f"{'TRC Y up from world up ' + world_up if fmt == 'trc' else 'world up ' + world_up}")
+    emit("export", out, format=fmt, frames=len(selection), markers=n_landmarks, units=unit, up=world_up, fps=rate)
 
 
 # ----------------------------------------------------------------------------------------------- layers

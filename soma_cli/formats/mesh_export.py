@@ -22,17 +22,26 @@ numbers when --frames picks some); LAYER is skin, muscle, bone or muscles; VIEW 
 name.
 
 obj
-    LAYER_F.obj per frame: `v x y z` (9 significant digits, metres), `vn` vertex normals, `f a//a b//b
+    LAYER_F.obj per frame: two `#` comment lines ("soma VERSION export: LAYER, frame F, from SOURCE";
+    "units: metres; up axis: U (the subject's world); vertex order: the predictions store's", U from
+    --up, default y), `v x y z` (9 significant digits, metres), `vn` vertex normals, `f a//a b//b
     c//c`; with --colors each vertex line carries its colour, `v x y z r g b` (r, g, b in [0, 1], the
-    common extension that MeshLab, Blender and trimesh read).
+    common extension that MeshLab, Blender and trimesh read). The muscles layer: all vertices first,
+    then per muscle (export.json's order) `o NAME`, `g NAME` and its faces; NAME is the muscle's name
+    with characters other than letters, digits, - _ . replaced by _.
 ply
-    LAYER_F.ply per frame, binary little-endian: float32 x y z, float32 nx ny nz, with --colors uchar
-    red green blue alpha; faces as uchar count + int32 indices (written by trimesh).
+    LAYER_F.ply per frame, binary little-endian: the same two lines as `comment`s, float32 x y z,
+    float32 nx ny nz, with --colors uchar red green blue alpha; faces as uchar count + int32 indices
+    (written by trimesh). The muscles layer: a face property `short part`, the muscle's index, and a
+    comment `part K NAME` for each muscle K.
+obj and ply with --split
+    the muscles layer as muscles_NAME_F.obj or .ply, one per muscle and frame: that muscle's vertices
+    (in the store's order) and faces alone, with the same header comments.
 pc2
     LAYER.pc2, a Point Cache 2 file of all frames (little-endian: "POINTCACHE2\\0", int32 version 1,
     int32 points, float32 start frame = the first frame number, float32 sample rate = the --frames step,
     int32 samples, then float32 x y z per point per sample), and LAYER.obj, the first frame as an OBJ with
-    the same vertex order, to apply the cache to.
+    the same vertex order (and, for the muscles, the named parts), to apply the cache to.
 glb
     motion.glb: every layer as one node per frame, switched by an animation (STEP keys on each frame
     node's scale); see soma-export(1) for the structure.
@@ -46,6 +55,7 @@ mp4
 Every folder also holds export.json: {"format", "layers": {LAYER: {"vertices", "faces", "files"}},
 "frames": {"first", "last", "step", "count"} (the frame numbers written), "fps", "colors" (true or
 false), "color_scale_mm", "source" (the predictions store, or the model, motion and canonical store),
+"up" (the up axis the headers state),
 "muscles": [{"name", "vertices": [first, end]}] (with the muscles layer: each muscle's vertex range),
 "views" (png and mp4 with --cameras: the cameras used), "retarget" (with --retarget: "pairs" of mapped
 joints [motion, subject], "dropped", "at_rest", "root_scale", "source_up", "subject_up")}.
@@ -53,18 +63,33 @@ joints [motion, subject], "dropped", "at_rest", "root_scale", "source_up", "subj
 
 
 def write_frame_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
-                    colours: np.ndarray | None) -> None:
+                    colours: np.ndarray | None, header: list[str] | None = None, parts: list | None = None) -> None:
     """One OBJ (formats.mesh.write_obj: positions to 9 significant digits, normals, optional colours (N, 3)
-    sRGB uint8, written as r g b in [0, 1])."""
+    sRGB uint8, written as r g b in [0, 1]); `header`: comment lines at the top; `parts`: named parts
+    [(name, first face, end face)], whose faces are written after an `o NAME` and a `g NAME` line each."""
     from soma_cli.formats.mesh import write_obj
 
-    write_obj(path, vertices, faces, normals=normals, colors=None if colours is None else np.asarray(colours) / 255.0)
+    colors = None if colours is None else np.asarray(colours) / 255.0
+    text = "\n".join(header) if header else None
+    if not parts:
+        write_obj(path, vertices, faces, normals=normals, colors=colors, header=text)
+        return
+    write_obj(path, vertices, np.zeros((0, 3), np.int64), normals=normals, colors=colors, header=text)
+    one_based = np.asarray(faces, np.int64) + 1
+    with open(path, "a") as stream:
+        for name, first, end in parts:
+            stream.write(f"o {name}\ng {name}\n")
+            block = one_based[first:end]
+            if len(block):
+                stream.write("\n".join("f %d//%d %d//%d %d//%d" % (a, a, b, b, c, c)
+                                       for a, b, c in block.tolist()) + "\n")
 
 
 def write_frame_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
-                    colours: np.ndarray | None) -> None:
+                    colours: np.ndarray | None, header: list[str] | None = None, parts: list | None = None) -> None:
     """One binary PLY with float32 positions and normals, and uchar RGBA colours when given ((N, 3) sRGB
-    uint8; alpha 255), written by trimesh."""
+    uint8; alpha 255), written by trimesh; `header`: comment lines; `parts` [(name, first face, end face)]:
+    a face property `part` (int16, the index into `parts`) and a comment `part K NAME` for each."""
     import trimesh
 
     rgba = None
@@ -72,23 +97,59 @@ def write_frame_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, normals
         rgba = np.concatenate([np.asarray(colours, np.uint8), np.full((len(colours), 1), 255, np.uint8)], axis=1)
     mesh = trimesh.Trimesh(vertices=np.asarray(vertices, dtype=np.float64), faces=np.asarray(faces),
                            vertex_normals=np.asarray(normals, dtype=np.float64), vertex_colors=rgba, process=False)
-    Path(path).write_bytes(mesh.export(file_type="ply", encoding="binary", vertex_normal=True))
+    comments = list(header or [])
+    if parts:
+        index = np.full(len(faces), -1, np.int16)
+        for k, (name, first, end) in enumerate(parts):
+            index[first:end] = k
+            comments.append(f"part {k} {name}")
+        mesh.face_attributes["part"] = index
+    data = mesh.export(file_type="ply", encoding="binary", vertex_normal=True)
+    # trimesh names itself in a comment; ours say what the file holds (the header is ASCII up to end_header)
+    end = data.index(b"end_header\n")
+    lines = [line for line in data[:end].split(b"\n") if line and not line.startswith(b"comment ")]
+    lines[2:2] = [f"comment {c}".encode("ascii", "replace") for c in comments]
+    Path(path).write_bytes(b"\n".join(lines) + b"\n" + data[end:])
+
+
+def safe_name(name: str) -> str:
+    """A part's name as it goes into OBJ object names and file names: no spaces or path characters."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name) or "part"
 
 
 class MeshSequence:
-    """LAYER_F.obj or LAYER_F.ply per frame in `folder`."""
+    """LAYER_F.obj or LAYER_F.ply per frame in `folder`.
 
-    def __init__(self, folder: Path, suffix: str, faces: dict[str, np.ndarray]):
+    parts: {layer: [(name, first vertex, end vertex, first face, end face)]}, a layer's named parts (the
+    individual muscles, whose faces are concatenated in that order): OBJ objects/groups and a PLY face
+    property, or with `split` one file per part, LAYER_NAME_F.obj / .ply (its vertices and faces alone).
+    header(layer, frame) -> the comment lines of a file."""
+
+    def __init__(self, folder: Path, suffix: str, faces: dict[str, np.ndarray], *, parts: dict | None = None,
+                 split: bool = False, header=None):
         self.folder = Path(folder)
         self.suffix = suffix
         self.faces = faces
         self.write = write_frame_obj if suffix == "obj" else write_frame_ply
+        self.parts = parts or {}
+        self.split = split
+        self.header = header or (lambda layer, frame: None)
         self.files = 0
 
     def add(self, frame: int, layer: str, vertices: np.ndarray, colours: np.ndarray | None) -> None:
         faces = self.faces[layer]
+        parts = self.parts.get(layer)
+        if parts and self.split:
+            for name, v0, v1, f0, f1 in parts:
+                local = faces[f0:f1] - v0
+                self.write(self.folder / f"{layer}_{safe_name(name)}_{frame:06d}.{self.suffix}", vertices[v0:v1],
+                           local, vertex_normals(vertices[v0:v1], local),
+                           None if colours is None else colours[v0:v1], self.header(f"{layer} {name}", frame))
+                self.files += 1
+            return
         self.write(self.folder / f"{layer}_{frame:06d}.{self.suffix}", vertices, faces,
-                   vertex_normals(vertices, faces), colours)
+                   vertex_normals(vertices, faces), colours, self.header(layer, frame),
+                   [(safe_name(name), f0, f1) for name, _, _, f0, f1 in parts] if parts else None)
         self.files += 1
 
     def close(self) -> None:
@@ -102,11 +163,13 @@ class PointCacheSequence:
     """LAYER.pc2 (all frames) and LAYER.obj (the first frame) per layer in `folder`."""
 
     def __init__(self, folder: Path, faces: dict[str, np.ndarray], n_vertices: dict[str, int], first_frame: int,
-                 step: int):
+                 step: int, *, parts: dict | None = None, header=None):
         from soma_cli.formats.pc2 import Pc2Writer
 
         self.folder = Path(folder)
         self.faces = faces
+        self.parts = parts or {}
+        self.header = header or (lambda layer, frame: None)
         self.writers = {layer: Pc2Writer(self.folder / f"{layer}.pc2", n_vertices[layer], first_frame, step)
                         for layer in faces}
         self.files = 2 * len(faces)
@@ -115,7 +178,10 @@ class PointCacheSequence:
     def add(self, frame: int, layer: str, vertices: np.ndarray, colours: np.ndarray | None) -> None:
         if layer not in self._topology_written:
             faces = self.faces[layer]
-            write_frame_obj(self.folder / f"{layer}.obj", vertices, faces, vertex_normals(vertices, faces), colours)
+            parts = self.parts.get(layer)
+            write_frame_obj(self.folder / f"{layer}.obj", vertices, faces, vertex_normals(vertices, faces), colours,
+                            self.header(layer, frame),
+                            [(safe_name(name), f0, f1) for name, _, _, f0, f1 in parts] if parts else None)
             self._topology_written.add(layer)
         self.writers[layer].add(np.asarray(vertices)[None])
 
