@@ -603,13 +603,12 @@ def check_chunk_bytes(store_path: Path, key: str, data: bytes | memoryview | np.
     """InputError unless the chunk `key` (its bytes as stored) ends with the CRC-32C of the rest."""
     import google_crc32c
 
-    array, _coords = _split_chunk_key(key) or (key, ())
-    view = memoryview(data).cast("B") if not isinstance(data, np.ndarray) else memoryview(data.reshape(-1).view(np.uint8))
-    if len(view) < 4:
-        raise InputError(f"{store_path}: array {array}: chunk {key} is truncated ({len(view)} bytes); "
-                         f"{_rerun_hint()}")
-    stored = int.from_bytes(bytes(view[-4:]), "little")
-    if google_crc32c.value(view[:-4]) != stored:
+    view = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data.reshape(-1).view(np.uint8)
+    if len(view) < 4 or google_crc32c.value(view[:-4]) != int(view[-4:].view("<u4")[0]):
+        array = (_split_chunk_key(key) or (key, ()))[0]
+        if len(view) < 4:
+            raise InputError(f"{store_path}: array {array}: chunk {key} is truncated ({len(view)} bytes); "
+                             f"{_rerun_hint()}")
         raise InputError(f"{store_path}: array {array}: chunk {key} fails its checksum (damaged or truncated); "
                          f"{_rerun_hint()}")
 
@@ -646,11 +645,11 @@ def _checked_store_class():
                 buffer = _get(self.root / key, prototype, byte_range)
             except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
                 buffer = None
-            if key == "zarr.json" or key.endswith("/zarr.json"):
+            if key.endswith("zarr.json"):
                 if buffer is not None:
                     _check_metadata_bytes(self.store_path, key, buffer.as_numpy_array())
                 return buffer
-            parsed = _split_chunk_key(key)
+            parsed = _split_chunk_key(key) if self.records else None
             record = self.records.get(parsed[0]) if parsed else None
             if record is None:
                 return buffer
