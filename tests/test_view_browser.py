@@ -128,3 +128,117 @@ def test_view_page_end_to_end(tmp_path):
                 browser.close()
     finally:
         viewer.close()
+
+
+# --- the server's Host and Origin checks (issue 19): a web page elsewhere, or a DNS-rebinding name, cannot read
+# the meshes; soma annotate --serve's rules -------------------------------------------------------------------
+
+WS_HANDSHAKE = ["Upgrade: websocket", "Connection: Upgrade", "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==",
+                "Sec-WebSocket-Version: 13", "Sec-WebSocket-Protocol: viser-v1.1.1"]
+
+
+def status_line(port: int, headers: list[str], websocket: bool) -> int:
+    """The HTTP status a raw request for / with `headers` gets (a WebSocket handshake when `websocket`)."""
+    import socket
+
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as connection:
+        lines = ["GET / HTTP/1.1", *(WS_HANDSHAKE if websocket else []), *headers]
+        connection.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
+        answer = b""
+        while b"\r\n" not in answer:
+            data = connection.recv(256)
+            if not data:
+                break
+            answer += data
+    return int(answer.split(b" ", 2)[1])
+
+
+def test_view_server_refuses_foreign_hosts_and_origins_on_http_and_websocket(tmp_path):
+    import reliability as R
+
+    from soma_cli.viewer.server import Viewer
+
+    what = "soma view: foreign Host / Origin on HTTP and WebSocket"
+    viewer = Viewer(open_data(build_stores(tmp_path)))  # the default port: 0, a free one
+    try:
+        port = viewer.port
+        assert port > 0 and viewer.url == f"http://127.0.0.1:{port}/"
+        own = f"127.0.0.1:{port}"
+        cases = [  # (headers, websocket, expected status)
+            ([f"Host: {own}"], False, 200),
+            ([f"Host: localhost:{port}"], False, 200),
+            ([f"Host: {own}", f"Origin: http://{own}"], True, 101),
+            ([f"Host: evil.example:{port}"], False, 403),  # DNS rebinding: the page's name resolves to 127.0.0.1
+            ([f"Host: evil.example:{port}"], True, 403),
+            ([f"Host: {own}", "Origin: http://evil.example"], False, 403),
+            ([f"Host: {own}", "Origin: http://evil.example"], True, 403),  # a web page elsewhere opening the socket
+            ([f"Host: {own}", f"Origin: http://localhost:{port}"], True, 403),
+            ([f"Host: 127.0.0.1:{port + 1}"], True, 403),
+            ([], True, 403),
+        ]
+        for headers, websocket, expected in cases:
+            found = status_line(port, headers, websocket)
+            R.record("safe loading and serving", what, ("correct" if expected < 400 else "clean_error")
+                     if found == expected else "unclean", f"{headers} websocket={websocket}: {found} != {expected}")
+        R.assert_clean("safe loading and serving", what, at_least=len(cases))
+    finally:
+        viewer.close()
+
+
+def test_a_page_of_another_origin_cannot_open_the_viewer_socket(tmp_path):
+    """Chromium on a page served from another local port (another origin) runs `new WebSocket` to the viewer:
+    the handshake is refused (the socket closes without opening), while the viewer's own page connects."""
+    import http.server
+    import threading
+
+    from soma_cli.viewer.server import Viewer
+
+    viewer = Viewer(open_data(build_stores(tmp_path)))
+    page_dir = tmp_path / "elsewhere"
+    page_dir.mkdir()
+    (page_dir / "index.html").write_text(
+        "<script>window.result = 'pending';"
+        f"const s = new WebSocket('ws://127.0.0.1:{viewer.port}/', ['viser-v1.1.1']);"
+        "s.onopen = () => { window.result = 'open'; };"
+        "s.onclose = () => { if (window.result === 'pending') window.result = 'refused'; };</script>")
+
+    class Quiet(http.server.SimpleHTTPRequestHandler):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, directory=str(page_dir), **kwargs)
+
+        def log_message(self, *args):
+            pass
+
+    other = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Quiet)
+    threading.Thread(target=other.serve_forever, daemon=True).start()
+    try:
+        with sync_playwright() as playwright:
+            browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS, headless=True)
+            try:
+                page = browser.new_page()
+                page.goto(f"http://127.0.0.1:{other.server_address[1]}/index.html")
+                page.wait_for_function("window.result !== 'pending'", timeout=30000)
+                assert page.evaluate("window.result") == "refused"
+                assert len(viewer.server.get_clients()) == 0
+                page.goto(viewer.url)
+                wait_for(lambda: len(viewer.server.get_clients()) == 1, what="the viewer's own page to connect")
+            finally:
+                browser.close()
+    finally:
+        other.shutdown()
+        viewer.close()
+
+
+def test_view_refuses_a_port_that_is_taken(tmp_path):
+    import socket
+
+    from soma_cli.commands.view import DEFAULT_PORT
+    from soma_cli.errors import InputError
+    from soma_cli.viewer.server import Viewer
+
+    assert DEFAULT_PORT == 0
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        with pytest.raises(InputError, match=f"--port {taken.getsockname()[1]}: already in use"):
+            Viewer(open_data(build_stores(tmp_path)), port=taken.getsockname()[1])
