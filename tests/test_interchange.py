@@ -2,8 +2,8 @@
 headers, and the completion of option values.
 
 The TRC is Pose2Sim's demo triangulation (tests/data/pose2sim, real data); the C3D files soma writes (with
-ezc3d) are read back with the other C3D library, `c3d`; the tracks store with gaps is the tiny synthetic
-subject's first shot, detected and triangulated by the real CLI.
+ezc3d) are read back with the other C3D library, `c3d`, and the TRC files with OpenSim's own reader; the
+tracks store with gaps is the tiny synthetic subject's first shot, detected and triangulated by the real CLI.
 """
 
 from __future__ import annotations
@@ -176,7 +176,7 @@ def test_c3d_of_a_pose2sim_import_keeps_labels_rate_and_metres_bit_for_bit(tmp_p
     store_path = tmp_path / "p.tracks.zarr"
     manifest(run_soma("import", POSE2SIM_TRC, "-o", store_path, "--up", "z"))
     out = tmp_path / "p.c3d"
-    manifest(run_soma("export", store_path, "-f", "c3d", "--units", "m", "-o", out))
+    assert manifest(run_soma("export", store_path, "--units", "m", "-o", out))["format"] == "c3d"  # -o's suffix
     labels, rate, first, units, screen, _, points, valid = read_with_c3d_library(out)
     store = open_store(store_path, "tracks")
     assert labels == store.attrs["landmark_names"] and labels[:2] == ["RHip", "RKnee"]
@@ -401,3 +401,23 @@ def test_completed_values_are_the_values_the_commands_accept():
     click_app = typer.main.get_command(app)
     for command, option in VALUE_COMPLETIONS:
         assert any(option in p.opts for p in click_app.commands[command].params), (command, option)
+
+
+def test_opensim_reads_the_trc_files_soma_writes(tmp_path, tiny_tracks):
+    """OpenSim's own TRC reader (TRCFileAdapter) on the files soma writes: the real data and a store whose
+    markers are missing in most frames, the last one of a row included."""
+    osim = pytest.importorskip("opensim")
+    manifest(run_soma("import", POSE2SIM_TRC, "-o", tmp_path / "p.tracks.zarr", "--up", "z"))
+    for store_path, name in ((tmp_path / "p.tracks.zarr", "p.trc"), (tiny_tracks, "x.trc")):
+        manifest(run_soma("export", store_path, "-o", tmp_path / name))
+        table = osim.TimeSeriesTableVec3(str(tmp_path / name))
+        points = open_store(store_path, "tracks").read("points").astype(np.float64)
+        read = np.array([[[table.getRowAtIndex(t)[m][k] for k in range(3)] for m in range(table.getNumColumns())]
+                         for t in range(table.getNumRows())])
+        if name == "p.trc":
+            points = points[..., [1, 2, 0]]  # the store is Z-up; the TRC Y-up
+        np.testing.assert_array_equal(np.isnan(read), np.isnan(points))
+        np.testing.assert_allclose(read, points, atol=1e-6)
+        assert table.getTableMetaDataAsString("Units") == "m"
+    assert list(table.getColumnLabels())[:2] == ["L0", "L1"] and table.getTableMetaDataAsString("DataRate") == "25"
+    np.testing.assert_allclose(np.array(table.getIndependentColumn())[:3], [0, 0.04, 0.08], atol=1e-12)

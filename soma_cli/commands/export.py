@@ -40,7 +40,8 @@ def export(
                              help="The folder to write; for trc, c3d and csv the file (it must not exist, unless "
                                   "--force)."),
     fmt: Optional[str] = typer.Option(
-        None, "--format", "-f", metavar="FORMAT", show_default="obj; trc for a tracks store",
+        None, "--format", "-f", metavar="FORMAT",
+        show_default="obj; for a tracks store the -o file's suffix if it is one of these, else trc",
         help="obj or ply (one mesh file per frame and layer), pc2 (a point cache per layer), glb (one file, "
              "every layer animated), png (images) or mp4 (a video per view); of a tracks store: trc (OpenSim, "
              "Pose2Sim), c3d (Vicon, Qualisys, OpenSim) or csv, one marker file."),
@@ -124,7 +125,8 @@ def export(
     predicted --chunk-frames frames at a time and every frame written as it comes, so memory does not grow
     with the length of the motion.
 
-    Markers (a tracks store of soma triangulate, filter or import; -f trc, c3d or csv, trc by default):
+    Markers (a tracks store of soma triangulate, filter or import; -f trc, c3d or csv, by default the
+    suffix of -o FILE when it is one of them, else trc):
     one file -o FILE with every landmark as a marker, named by the store's landmark_names (soma import's)
     or Lk for landmark k, at the store's frame rate (divided by the --frames step). trc is OpenSim's
     format, Y up as Pose2Sim writes it: the world's up axis (--up; default the store's up_axis, else y)
@@ -203,7 +205,9 @@ def export(
             if given:
                 raise InputError(f"{given[0]} is for the mesh formats of a predictions store; a tracks store "
                                  "exports its landmarks (-f trc, c3d or csv)")
-            _export_markers(path, out, fmt or "trc", up, units, frames, force, chunk_frames)
+            suffix = out.suffix.lower().lstrip(".")
+            _export_markers(path, out, fmt or (suffix if suffix in MARKER_FORMATS else "trc"), up, units, frames,
+                            force, chunk_frames)
             return
         predictions = path
     fmt = fmt or "obj"
