@@ -190,6 +190,58 @@ def test_c3d_of_a_pose2sim_import_keeps_labels_rate_and_metres_bit_for_bit(tmp_p
     assert again.attrs["up_axis"] == "z" and again.attrs["landmark_names"] == labels and again.attrs["fps"] == 60
 
 
+def test_import_of_a_c3d_written_by_the_other_library(tmp_path):
+    """A C3D file from elsewhere (written by the `c3d` package: millimetres, no screen axes, a point made
+    invalid by its residual -1) imports in metres with its labels, rate and gap."""
+    import c3d
+
+    rng = np.random.default_rng(3)
+    truth = rng.uniform(-1500, 1500, (6, 3, 3)).astype(np.float32)
+    writer = c3d.Writer(point_rate=100.0, point_units="mm  ")
+    for t in range(6):
+        frame = np.zeros((3, 5), np.float32)
+        frame[:, :3] = truth[t]
+        if t == 2:
+            frame[1] = (0, 0, 0, -1, 0)
+        writer.add_frames([(frame, np.zeros((0, 0)))])
+    writer.set_point_labels(["LASI", "RASI", "C7"])
+    with open(tmp_path / "vicon.c3d", "wb") as stream, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        writer.write(stream)
+    result = run_soma("import", tmp_path / "vicon.c3d", "-o", tmp_path / "v.tracks.zarr")
+    assert manifest(result)["reconstructed"] == 17 and "taken as z" in result.stderr
+    store = open_store(tmp_path / "v.tracks.zarr", "tracks")
+    points = store.read("points")
+    assert np.isnan(points[2, 1]).all() and np.isfinite(np.delete(points.reshape(18, 3), 7, axis=0)).all()
+    truth = truth.astype(np.float64) / 1000
+    truth[2, 1] = np.nan
+    np.testing.assert_allclose(points, truth, rtol=1e-6, atol=1e-9)
+    assert store.attrs["landmark_names"] == ["LASI", "RASI", "C7"] and store.attrs["fps"] == 100
+    assert store.attrs["up_axis"] == "z" and store.attrs["imported_from"]["units"] == "mm"
+
+
+def test_trc_reader_takes_millimetres_nan_text_and_skipped_frames(tmp_path):
+    names, rate, _, numbers, times, original = parse_trc_text(POSE2SIM_TRC)
+    lines = POSE2SIM_TRC.read_text().splitlines()
+    lines[2] = lines[2].replace("\tm\t", "\tmm\t")
+    rows = []
+    for line in lines[5:]:
+        fields = line.split("\t")
+        values = [f"{float(v) * 1000:.12g}" for v in fields[2:]]
+        if fields[0] == "10":
+            values[3:6] = ["nan", "NaN", "nan"]  # marker 2 missing, as some writers say it
+        if fields[0] != "50":  # a frame that was never written
+            rows.append("\t".join(fields[:2] + values))
+    (tmp_path / "mm.trc").write_text("\n".join(lines[:5] + rows) + "\n")
+    result = run_soma("import", tmp_path / "mm.trc", "-o", tmp_path / "mm.tracks.zarr")
+    assert manifest(result)["frames"] == 100 and "holds 99" in result.stderr  # NumFrames says 100
+    points = open_store(tmp_path / "mm.tracks.zarr", "tracks").read("points")
+    expected = original.copy()
+    expected[9, 1] = np.nan
+    expected[49] = np.nan
+    np.testing.assert_allclose(points, expected, atol=1e-6)
+
+
 def test_import_maps_named_markers_to_landmarks(tmp_path):
     mapping = {"RHip": 8, "LHip": 9, "Neck": 0, "Nose": None, "NotThere": 5}
     (tmp_path / "map.json").write_text(json.dumps(mapping))
@@ -314,6 +366,14 @@ def test_ply_muscles_carry_a_part_property_and_split_writes_one_file_per_muscle(
                 np.testing.assert_array_equal(faces, local + (1 if name == "triceps" else 0))
         assert json.loads((split / "export.json").read_text())["layers"]["muscles"]["files"] == \
             f"muscles_NAME_FFFFFF.{fmt}"
+
+
+def test_pc2_companion_obj_names_the_muscles_too(data):
+    out = data["folder"] / "named_pc2"
+    export(data["predictions"], "-o", out, "-f", "pc2", "-l", "muscles")
+    comments, vertices, parts, _ = obj_parts(out / "muscles.obj")
+    assert list(parts) == ["biceps", "triceps"] and any("units: metres" in c for c in comments)
+    np.testing.assert_allclose(vertices, data["muscles"][0], atol=1e-6)
 
 
 def test_split_needs_the_muscles_layer_and_a_mesh_format(data, tmp_path):
