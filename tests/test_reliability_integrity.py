@@ -552,3 +552,32 @@ def test_integrity_errors_are_input_errors_in_process(capture, tmp_path):
     chunk_files(store, "points")[0].unlink()
     with pytest.raises(InputError, match="points/c/0/0/0 is missing"):
         open_store(store).read("points")
+
+
+def test_a_full_disk_while_saving_a_model_is_one_line_and_leaves_no_temporary(limb, tmp_path, monkeypatch):
+    """ENOSPC from the write of weights.safetensors (and of config.json): InputError naming the file and saying
+    the disk is full, no temporary left beside it."""
+    from soma_cli.model import checkpoint
+    from soma_cli.model.checkpoint import build_model, save_model
+
+    what = "full disk while saving a model"
+    model = build_model(limb["config"], seed=0)
+    for failing in ("weights.safetensors", "config.json"):
+        real_open = open
+
+        def full_open(path, mode="r", *args, failing=failing, **kwargs):
+            stream = real_open(path, mode, *args, **kwargs)
+            if "w" in mode and failing in str(path):
+                stream.close()
+                raise OSError(errno.ENOSPC, "No space left on device", str(path))
+            return stream
+
+        folder = tmp_path / failing
+        with monkeypatch.context() as patch:
+            patch.setattr(checkpoint, "open", full_open, raising=False)
+            outcome = R.classify_call(FAULT, what, lambda: save_model(folder, model, limb["config"]),
+                                      check=lambda _result: False, names="No space left on device")
+        left = sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+        if outcome == "clean_error" and left:
+            R.record(FAULT, what, "unclean", f"temporaries left: {left}")
+    R.assert_clean(FAULT, what, at_least=2)
