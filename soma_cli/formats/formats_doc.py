@@ -69,6 +69,11 @@ ROOT_ATTRIBUTES: dict[str, str] = {
                      "store whose soma_complete is not true",
     "soma_fingerprint": "a string identifying the inputs and parameters of the run, or null; an "
                         "unfinished store is resumed (--resume) only by a run with the same fingerprint",
+    "soma_integrity": "written with soma_complete: what a whole store holds, {\"version\": 1, \"arrays\": "
+                      "{PATH: {\"grid\": chunks per dimension, \"crc32c\": whether its chunks end with a "
+                      "CRC-32C, \"n_chunks\": chunks on disk, \"present\": \"all\" or which chunks exist, one "
+                      "bit per chunk of the grid in C order, packed (numpy packbits), zlib-compressed, base64}}}; "
+                      "absent in stores of soma versions that did not record it",
 }
 
 DESCRIPTION = """
@@ -134,6 +139,14 @@ the listed dtype and number of dimensions; that fixed sizes match and that a dim
 same size in every array of the store; that the required attributes exist. Optional arrays are
 checked the same way when present. A failed check ends the command with exit status 2 and a message
 naming the store and the problem.
+
+Integrity. The last codec of every array soma writes is zarr's crc32c codec: each chunk file ends with
+the CRC-32C of the encoded bytes before it. Zarr leaves out chunks that hold only the fill value, so a
+missing chunk file is not in itself an error: the root attribute soma_integrity records which chunks
+exist. Every read checks what it reads: a chunk the record lists that is gone, a chunk whose checksum
+fails (flipped bytes, a truncated file) and a zarr.json that is not valid JSON end the command with
+exit status 2 and a message naming the store, the array and the chunk (or the file). soma info checks
+that every recorded chunk is present; soma info --verify reads every chunk and checks its checksum.
 """
 
 STORE_FILES = """
