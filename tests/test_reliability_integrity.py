@@ -581,3 +581,28 @@ def test_a_full_disk_while_saving_a_model_is_one_line_and_leaves_no_temporary(li
         if outcome == "clean_error" and left:
             R.record(FAULT, what, "unclean", f"temporaries left: {left}")
     R.assert_clean(FAULT, what, at_least=2)
+
+
+def test_a_truncated_chunk_of_a_store_of_an_older_soma_is_named(tmp_path):
+    """A store as soma wrote them before the checksums (zarr's default codecs, no integrity record): it still
+    opens, and a truncated or damaged chunk, which only fails to decode, is named all the same."""
+    import zarr
+
+    what = "store of an older soma (no checksums) with a damaged chunk"
+    rng = random.Random(5)
+    for case in range(6):
+        path = tmp_path / f"old{case}.tracks.zarr"
+        group = zarr.open_group(zarr.storage.LocalStore(path), mode="w", zarr_format=3)
+        values = np.random.default_rng(case).normal(size=(24, 8, 3)).astype(np.float32)
+        group.create_array("points", shape=values.shape, chunks=(8, 8, 3), dtype="float32")[...] = values
+        for name, dtype in (("reproj_error", "float32"), ("n_views", "int16")):
+            group.create_array(name, shape=(24, 8), chunks=(8, 8), dtype=dtype)[...] = 1
+        group.attrs.update({"soma_kind": "tracks", "soma_complete": True, "fps": 25.0, "n_markers": 2,
+                            "landmarks": 8})
+        assert open_store(path).records is None
+        chunk = rng.choice(chunk_files(path, "points"))
+        data = chunk.read_bytes()
+        chunk.write_bytes(data[: rng.randrange(1, len(data) - 1)] if case % 2 else b"\0" * len(data))
+        R.classify_call(BAD, what, lambda: read_as_the_commands_do(path), check=lambda _result: False,
+                        names=key_of(path, chunk))
+    R.assert_clean(BAD, what, at_least=6)

@@ -670,8 +670,48 @@ def _checked_store_class():
             # in a thread, as LocalStore reads: the checksum of one chunk never holds up the others
             return await asyncio.to_thread(self._read, key, prototype or default_buffer_prototype(), byte_range)
 
+    _install_naming_pipeline(CheckedStore)
     _CheckedStore = CheckedStore
     return CheckedStore
+
+
+def _install_naming_pipeline(checked_store_class) -> None:
+    """Make zarr decode chunks with a pipeline that names the chunk a decode error comes from, when the chunk
+    was read through a CheckedStore: a chunk of an array without a checksum (a store of an older soma) that is
+    truncated or damaged otherwise ends in zarr's bare "Zstd decompression error". zarr's own pipeline does
+    the work; only its error path is added (per process: zarr picks the pipeline class from its config)."""
+    import zarr
+    from zarr.core.codec_pipeline import BatchedCodecPipeline
+    from zarr.registry import register_pipeline
+
+    class NamingPipeline(BatchedCodecPipeline):
+        async def read_batch(self, batch_info, out, drop_axes=()):
+            batch_info = list(batch_info)
+            try:
+                await super().read_batch(batch_info, out, drop_axes)
+            except InputError:
+                raise
+            except Exception as error:  # noqa: BLE001 - re-raised unless a chunk of a checked store is at fault
+                for byte_getter, spec, *_ in batch_info:
+                    store = getattr(byte_getter, "store", None)
+                    if not isinstance(store, checked_store_class):
+                        continue
+                    data = await byte_getter.get(spec.prototype)
+                    if data is None:
+                        continue
+                    try:
+                        await self.decode_batch([(data, spec)])
+                    except Exception as reason:  # noqa: BLE001 - this chunk does not decode: that is the finding
+                        key = str(byte_getter.path)
+                        array = (_split_chunk_key(key) or (key, ()))[0]
+                        said = " ".join(str(reason).split())[:80] or type(reason).__name__
+                        raise InputError(f"{store.store_path}: array {array}: chunk {key} does not decode "
+                                         f"({said}); {_rerun_hint()}") from None
+                raise error
+
+    NamingPipeline.__module__, NamingPipeline.__qualname__ = __name__, "NamingPipeline"
+    register_pipeline(NamingPipeline)
+    zarr.config.set({"codec_pipeline.path": f"{__name__}.NamingPipeline"})
 
 
 _CheckedStore = None
