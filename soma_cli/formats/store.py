@@ -8,12 +8,13 @@ that opens as complete, and two writers of the same output never mix (the second
 `man soma-formats` is the authority on each kind's arrays; SCHEMAS below is its machine-readable form.
 
 Integrity. Every array soma writes ends its chunk pipeline with zarr's crc32c codec (a CRC-32C of each encoded
-chunk appended to it), and `commit` records, in the same root-attribute write that sets `soma_complete`,
-`soma_integrity`: per array its chunk grid and which chunks exist (zarr leaves out chunks that hold only the
-fill value, so "absent" is a legitimate state and cannot be told from "deleted" without this record). Stores
-are read through `CheckedStore`, which turns a recorded chunk that is gone, a chunk whose checksum fails
-(flipped bytes, a truncated file) and a metadata file that is not JSON into an InputError naming the store,
-the array and the chunk, whichever code path reads it. Stores written before this record existed (no
+chunk appended to it, checked by zarr as it decodes), and `commit` records, in the same root-attribute write
+that sets `soma_complete`, `soma_integrity`: per array its chunk grid and which chunks exist (zarr leaves out
+chunks that hold only the fill value, so "absent" is a legitimate state and cannot be told from "deleted"
+without this record). Stores are read through `CheckedStore`, which turns a recorded chunk that is gone and a
+metadata file that is not JSON into an InputError naming the store, the array and the chunk, and with zarr's
+codec pipeline replaced by `NamingPipeline`, which does the same for a chunk whose checksum fails (flipped
+bytes, a truncated file) or that does not decode, whichever code path reads it. Stores written before this record existed (no
 `soma_integrity` attribute) are read as before; `verify_store` checks a whole store (`soma info --verify`).
 """
 
@@ -632,8 +633,9 @@ def _checked_store_class():
 
     class CheckedStore(LocalStore):
         """A read-only LocalStore that verifies what it reads against the store's integrity record: a recorded
-        chunk that is gone or fails its checksum, and metadata that is not JSON, raise InputError naming the
-        chunk (zarr itself would return the fill value for a missing chunk, silently)."""
+        chunk that is gone, and metadata that is not JSON, raise InputError naming it (zarr itself would
+        return the fill value for a missing chunk, silently). A chunk that fails its checksum or does not
+        decode is named by NamingPipeline."""
 
         def __init__(self, root, records: dict[str, _ArrayRecord] | None):
             super().__init__(root, read_only=True)
@@ -653,13 +655,10 @@ def _checked_store_class():
             record = self.records.get(parsed[0]) if parsed else None
             if record is None:
                 return buffer
-            if buffer is None:
-                if record.expects(parsed[1]):
-                    raise InputError(f"{self.store_path}: array {parsed[0]}: chunk {key} is missing; "
-                                     f"{_rerun_hint()}")
-                return None
-            if record.crc32c and byte_range is None:
-                check_chunk_bytes(self.store_path, key, buffer.as_numpy_array())
+            if buffer is None and record.expects(parsed[1]):
+                raise InputError(f"{self.store_path}: array {parsed[0]}: chunk {key} is missing; {_rerun_hint()}")
+            # The checksum itself is zarr's crc32c codec's to check, once, as it decodes; NamingPipeline turns
+            # its failure into the line naming this chunk.
             return buffer
 
         async def get(self, key, prototype=None, byte_range=None):
@@ -677,12 +676,13 @@ def _checked_store_class():
 
 def _install_naming_pipeline(checked_store_class) -> None:
     """Make zarr decode chunks with a pipeline that names the chunk a decode error comes from, when the chunk
-    was read through a CheckedStore: a chunk of an array without a checksum (a store of an older soma) that is
+    was read through a CheckedStore (and check crc32c without a task per chunk): a chunk of an array without a checksum (a store of an older soma) that is
     truncated or damaged otherwise ends in zarr's bare "Zstd decompression error". zarr's own pipeline does
     the work; only its error path is added (per process: zarr picks the pipeline class from its config)."""
     import zarr
+    from zarr.codecs import Crc32cCodec
     from zarr.core.codec_pipeline import BatchedCodecPipeline
-    from zarr.registry import register_pipeline
+    from zarr.registry import register_codec, register_pipeline
 
     class NamingPipeline(BatchedCodecPipeline):
         async def read_batch(self, batch_info, out, drop_axes=()):
@@ -692,6 +692,7 @@ def _install_naming_pipeline(checked_store_class) -> None:
             except InputError:
                 raise
             except Exception as error:  # noqa: BLE001 - re-raised unless a chunk of a checked store is at fault
+                checksummed = bool(self.bytes_bytes_codecs) and isinstance(self.bytes_bytes_codecs[-1], Crc32cCodec)
                 for byte_getter, spec, *_ in batch_info:
                     store = getattr(byte_getter, "store", None)
                     if not isinstance(store, checked_store_class):
@@ -699,19 +700,35 @@ def _install_naming_pipeline(checked_store_class) -> None:
                     data = await byte_getter.get(spec.prototype)
                     if data is None:
                         continue
+                    key = str(byte_getter.path)
+                    if checksummed:  # "fails its checksum" says more than the codec's bytes-by-bytes message
+                        check_chunk_bytes(store.store_path, key, data.as_numpy_array())
                     try:
                         await self.decode_batch([(data, spec)])
                     except Exception as reason:  # noqa: BLE001 - this chunk does not decode: that is the finding
-                        key = str(byte_getter.path)
                         array = (_split_chunk_key(key) or (key, ()))[0]
                         said = " ".join(str(reason).split())[:80] or type(reason).__name__
                         raise InputError(f"{store.store_path}: array {array}: chunk {key} does not decode "
                                          f"({said}); {_rerun_hint()}") from None
                 raise error
 
-    NamingPipeline.__module__, NamingPipeline.__qualname__ = __name__, "NamingPipeline"
+    class InlineCrc32cCodec(Crc32cCodec):
+        """zarr's crc32c codec (the same bytes, the same check) with its batch calls done inline: zarr runs
+        each codec on each chunk as an asyncio task of its own, which for a checksum of microseconds costs more
+        than the checksum (2% of reading a tracks store, benchmarks/verify_cost.py)."""
+
+        async def decode(self, chunks_and_specs):
+            return [None if data is None else self._decode_sync(data, spec) for data, spec in chunks_and_specs]
+
+        async def encode(self, chunks_and_specs):
+            return [None if data is None else self._encode_sync(data, spec) for data, spec in chunks_and_specs]
+
+    for cls in (NamingPipeline, InlineCrc32cCodec):
+        cls.__module__, cls.__qualname__ = __name__, cls.__name__
     register_pipeline(NamingPipeline)
-    zarr.config.set({"codec_pipeline.path": f"{__name__}.NamingPipeline"})
+    register_codec("crc32c", InlineCrc32cCodec)
+    zarr.config.set({"codec_pipeline.path": f"{__name__}.NamingPipeline",
+                     "codecs.crc32c": f"{__name__}.InlineCrc32cCodec"})
 
 
 _CheckedStore = None
