@@ -12,10 +12,11 @@ chunk appended to it, checked by zarr as it decodes), and `commit` records, in t
 that sets `soma_complete`, `soma_integrity`: per array its chunk grid and which chunks exist (zarr leaves out
 chunks that hold only the fill value, so "absent" is a legitimate state and cannot be told from "deleted"
 without this record). Stores are read through `CheckedStore`, which turns a recorded chunk that is gone and a
-metadata file that is not JSON into an InputError naming the store, the array and the chunk, and with zarr's
-codec pipeline replaced by `NamingPipeline`, which does the same for a chunk whose checksum fails (flipped
-bytes, a truncated file) or that does not decode, whichever code path reads it. Stores written before this record existed (no
-`soma_integrity` attribute) are read as before; `verify_store` checks a whole store (`soma info --verify`).
+metadata file that is not JSON into an InputError naming the store, the array and the chunk; zarr's codec
+pipeline is replaced by `NamingPipeline`, which does the same for a chunk whose checksum fails (flipped bytes,
+a truncated file) or that does not decode, whichever code path reads it. Stores written before this record
+existed (no `soma_integrity` attribute) are read as before, a chunk that does not decode named all the same;
+`verify_store` checks a whole store (`soma info --verify`).
 """
 
 from __future__ import annotations
@@ -604,7 +605,7 @@ def check_chunk_bytes(store_path: Path, key: str, data: bytes | memoryview | np.
     """InputError unless the chunk `key` (its bytes as stored) ends with the CRC-32C of the rest."""
     import google_crc32c
 
-    view = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data.reshape(-1).view(np.uint8)
+    view = data.reshape(-1).view(np.uint8) if isinstance(data, np.ndarray) else np.frombuffer(data, np.uint8)
     if len(view) < 4 or google_crc32c.value(view[:-4]) != int(view[-4:].view("<u4")[0]):
         array = (_split_chunk_key(key) or (key, ()))[0]
         if len(view) < 4:
@@ -666,7 +667,7 @@ def _checked_store_class():
 
             if not self._is_open:
                 await self._open()
-            # in a thread, as LocalStore reads: the checksum of one chunk never holds up the others
+            # in a thread, as LocalStore reads
             return await asyncio.to_thread(self._read, key, prototype or default_buffer_prototype(), byte_range)
 
     _install_naming_pipeline(CheckedStore)
@@ -676,9 +677,10 @@ def _checked_store_class():
 
 def _install_naming_pipeline(checked_store_class) -> None:
     """Make zarr decode chunks with a pipeline that names the chunk a decode error comes from, when the chunk
-    was read through a CheckedStore (and check crc32c without a task per chunk): a chunk of an array without a checksum (a store of an older soma) that is
-    truncated or damaged otherwise ends in zarr's bare "Zstd decompression error". zarr's own pipeline does
-    the work; only its error path is added (per process: zarr picks the pipeline class from its config)."""
+    was read through a CheckedStore: a chunk that fails its checksum, or one of an array without a checksum
+    (a store of an older soma) that is truncated, would otherwise end in zarr's bare ValueError or "Zstd
+    decompression error". zarr's own pipeline does the work; only its error path is added. And check crc32c
+    without a task per chunk. Per process: zarr picks both classes from its config."""
     import zarr
     from zarr.codecs import Crc32cCodec
     from zarr.core.codec_pipeline import BatchedCodecPipeline
@@ -692,7 +694,8 @@ def _install_naming_pipeline(checked_store_class) -> None:
             except InputError:
                 raise
             except Exception as error:  # noqa: BLE001 - re-raised unless a chunk of a checked store is at fault
-                checksummed = bool(self.bytes_bytes_codecs) and isinstance(self.bytes_bytes_codecs[-1], Crc32cCodec)
+                codecs = self.bytes_bytes_codecs
+                checksummed = bool(codecs) and isinstance(codecs[-1], Crc32cCodec)
                 for byte_getter, spec, *_ in batch_info:
                     store = getattr(byte_getter, "store", None)
                     if not isinstance(store, checked_store_class):
