@@ -359,7 +359,8 @@ def test_weights_that_give_nan_stop_infer_and_export(limb, tmp_path):
         R.record(BAD, what, "clean_error" if ok else "unclean", f"exit {code}: {err[-300:]!r}")
     # and a predictions store holding a NaN (written by an older soma) is not exported
     store = copy_store(limb["predictions"], tmp_path, "nan.predictions.zarr")
-    with create_store(tmp_path / "n.predictions.zarr", "predictions", attrs=dict(open_store(store).attrs)) as w:
+    kept = {k: v for k, v in open_store(store).attrs.items() if not k.startswith("soma_")}
+    with create_store(tmp_path / "n.predictions.zarr", "predictions", attrs=kept) as w:
         for name, array in open_store(store).group.arrays():
             data = array[...]
             if name == "skin":
