@@ -607,3 +607,40 @@ def test_a_truncated_chunk_of_a_store_of_an_older_soma_is_named(tmp_path):
         R.classify_call(BAD, what, lambda: read_as_the_commands_do(path), check=lambda _result: False,
                         names=key_of(path, chunk))
     R.assert_clean(BAD, what, at_least=6)
+
+
+def test_every_output_under_a_file_or_on_a_read_only_file_system_is_one_line(limb, tmp_path):
+    """The commands that write a file, a folder or a subject, with the output under a plain file and (where
+    a tmpfs can be mounted) on a read-only file system: exit 2, one line naming the output, nothing left."""
+    from test_reliability_faults import small_filesystem
+
+    what = "outputs under a file or on a read-only file system"
+    afile = tmp_path / "plain.txt"
+    afile.write_text("x")
+    mount = tmp_path / "ro"
+    unmount = small_filesystem(mount, "64k")
+    roots = [afile]
+    if unmount is not None:
+        subprocess.run(["mount", "-o", "remount,ro", str(mount)], check=True)
+        roots.append(mount)
+    commands = {  # name -> (the command line for an output under `root`, that output)
+        "info": lambda root: (["info", limb["motion"], "--positions", root / "p.csv"], root / "p.csv"),
+        "export": lambda root: (["export", limb["predictions"], "-f", "pc2", "-o", root / "e"], root / "e"),
+        "infer": lambda root: (["infer", limb["model"], "--motion", limb["motion"], "--bvh-units", "m",
+                                "--device", "cpu", "-o", root / "p.zarr"], root / "p.zarr"),
+        "figure": lambda root: (["--quiet", "figure", limb["model"], "--motion", limb["motion"], "--bvh-units", "m",
+                                 "--size", "160x120", "-o", root / "f.png"], root / "f.png"),
+        "synth": lambda root: (["synth", root / "s", "--preset", "tiny"], root / "s"),
+    }
+    try:
+        for root in roots:
+            for name, command in commands.items():
+                args, out = command(root)
+                refused(FAULT, what, args, out)
+                left = sorted(p.name for p in mount.iterdir()) if root == mount else []
+                if left:
+                    R.record(FAULT, what, "unclean", f"{name} left {left}")
+    finally:
+        if unmount is not None:
+            unmount()
+    R.assert_clean(FAULT, what, at_least=len(commands) * len(roots))

@@ -93,8 +93,9 @@ def annotate(
         raise InputError(f"{out}: is a directory; give a file name with -o")
     if out.exists() and not force:
         raise InputError(f"{out}: exists; pass --force to overwrite it or -o for another name")
-    if not out.parent.is_dir():
-        raise InputError(f"{out}: folder {out.parent} does not exist")
+    from soma_cli.formats.store import check_output_parent
+
+    check_output_parent(out)
 
     inputs = load_inputs(atlas, mesh, suit, inverted, snap_px)
     manual_markers = read_manual(manual, inputs) if manual is not None else None

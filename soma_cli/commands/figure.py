@@ -268,8 +268,9 @@ def _check_output(out: Path, force: bool) -> None:
         raise InputError(f"{out}: is a directory; give -o a PNG file name")
     if out.exists() and not force:
         raise InputError(f"{out}: output exists; pass --force to replace it, or choose another -o")
-    if not out.parent.is_dir():
-        raise InputError(f"{out.parent}: output's parent folder does not exist")
+    from soma_cli.formats.store import check_output_parent
+
+    check_output_parent(out)
 
 
 def _largest_muscle_displacement(source, selection: range, chunk_frames: int, layers: list, advance) -> dict:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import shutil
 import time
 from pathlib import Path
@@ -114,8 +115,9 @@ def synth(
     if out.exists() and any(out.iterdir()):
         if not force:
             raise InputError(f"{out}: exists and is not empty; pass --force to replace it, or choose another folder")
-    if not out.parent.exists():
-        raise InputError(f"{out.parent}: folder does not exist")
+    from soma_cli.formats.store import check_output_parent
+
+    check_output_parent(out)
     partial = out.parent / f".{out.name}.partial"
     if partial.exists():
         shutil.rmtree(partial)
@@ -124,8 +126,15 @@ def synth(
         meta = build_subject(partial, chosen, seed=seed, workers=workers or default_workers(),
                              render=False if no_render or minutes is not None else None, preview=preview,
                              minutes=minutes)
-    except BaseException:
+    except BaseException as error:
         shutil.rmtree(partial, ignore_errors=True)
+        if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES,
+                                                          errno.EPERM):
+            # the file system's refusal (full, read-only, not ours) is the user's to fix: one line naming it
+            what_to_do = "free space" if error.errno in (errno.ENOSPC, errno.EDQUOT) else \
+                "choose a folder where this user may write"
+            raise InputError(f"{out}: cannot write the subject: {error.strerror or error}; nothing was left "
+                             f"behind; {what_to_do}") from None
         raise
     # subject.json names the folder it is written for, set before the rename: a kill between the two would
     # leave a finished subject named after the partial folder

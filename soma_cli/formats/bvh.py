@@ -27,6 +27,7 @@ Errors: every problem with a file raises `InputError("FILE:LINE: what is wrong; 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import math
@@ -617,7 +618,8 @@ def _write_text(path: Path, text: str) -> None:
         tmp.write_text(text, encoding="utf-8")
         os.replace(tmp, path)
     except OSError as err:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # a read-only file system refuses even this unlink (EROFS)
+            tmp.unlink(missing_ok=True)
         raise InputError(f"{path}: cannot write: {err.strerror or err}") from None
 
 

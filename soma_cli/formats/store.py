@@ -273,7 +273,7 @@ class Lock:
                 fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
             except OSError as error:
                 if error.errno in _WRITE_ERRNOS:
-                    raise InputError(f"{self.path.parent}: cannot write in this folder "
+                    raise InputError(f"{output}: cannot write in its folder {self.path.parent} "
                                      f"({error.strerror or error}); choose an output where this user may "
                                      "write") from None
                 raise

@@ -3,6 +3,7 @@ a half-written file, a crash leaves the old one)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import uuid
 from pathlib import Path
@@ -25,11 +26,18 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
             stream.write(data)
         os.replace(temporary, path)
     except OSError as error:
-        temporary.unlink(missing_ok=True)
+        _remove(temporary)
         raise InputError(f"{path}: cannot write: {error.strerror or error}") from None
     except BaseException:
-        temporary.unlink(missing_ok=True)
+        _remove(temporary)
         raise
+
+
+def _remove(path: Path) -> None:
+    # on a read-only file system even the unlink of a file never created fails (EROFS, not ENOENT): that must
+    # not replace the error being reported
+    with contextlib.suppress(OSError):
+        path.unlink(missing_ok=True)
 
 
 def read_text_file(path: str | Path, what: str, expected: str) -> str:
