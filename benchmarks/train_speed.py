@@ -8,15 +8,18 @@ Templates (as benchmarks/infer_speed.py builds them, nothing rendered): the full
 vertices with its 110 markers; muscle and bone layers 1 and 2 cm under the skin along the vertex normals.
 Data: the pose features and transforms of a seeded squats shot, canonical residuals ~ N(0, 5 mm) at the
 landmarks with 20% missing. The paper's defaults: the U-Net (512, 1024, 1024), batch 128, Adam lr 1e-4,
-gradient clipping 1.0, LossWeights() (every energy on).
+gradient clipping 1.0, LossWeights() (every energy on). The networks predict through soma train's output
+basis (soma_cli.model.basis, all bound landmarks as controls).
 
 Rows per size, over --steps timed steps after one untimed warm-up step (the best step): seconds and
 frames/s by the wall clock, and CPU seconds and frames per CPU second (all threads; on a machine shared with
 other work the wall clock says more about the others than about soma):
 - "networks only": the two networks forward, a sum of squares of their outputs backward, clipping and Adam:
   the floor that no choice of energies can beat;
-- "E_total (all energies)": the same step with soma's objective (losses.SomaObjective) as the loss, split
-  into its parts (network forward, objective forward, backward through both, clipping + Adam);
+- "E_total (soma train)": the same step with soma train's objective (losses.SomaObjective with its E_mag
+  weight and its priors on --prior-frames of each batch) as the loss, split into its parts (network
+  forward, objective forward, backward through both, clipping + Adam);
+- "E_total (all energies)": the paper's objective, every prior on every frame of the batch;
 - "E_total, --ablate physics": the objective without E_bi, E_stretch and E_vol;
 - "training.train (1 epoch)": soma train's own loop (`model.training.train`, what `soma train` runs) on
   --steps + 1 batches, the first batch untimed.
@@ -38,6 +41,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from infer_speed import body_template, squats_pose  # noqa: E402 - the benchmark's sibling
+
+from soma_cli.model.schedule import MAGNITUDE_SKIN, PRIOR_FRAMES  # noqa: E402 - soma train's defaults
 
 SIZES = {"full": (None, 2310), "demo": (6000, 110)}  # name -> (vertices (None: full), markers), soma synth presets
 RESIDUAL_MM = 5.0
@@ -62,11 +67,16 @@ def new_model(template: dict, weights, seed: int = 0):
     from soma_cli.formats.store import SCHEMAS
     from soma_cli.model import checkpoint
 
+    from soma_cli.model.basis import output_basis
+
     arrays = {k: v for k, v in template.items() if k in SCHEMAS["canonical"].arrays}
     names = template["joint_names"]
+    basis, _, _ = output_basis(arrays, np.flatnonzero(np.asarray(arrays["marker_face"]) >= 0))
     config = checkpoint.ModelConfig("unet", 9 * (len(names) - 1), int(template["skin"].shape[0]), names,
-                                    checkpoint.canonical_digest(arrays), weights.to_dict())
+                                    checkpoint.canonical_digest(arrays), weights.to_dict(),
+                                    n_controls=int(basis.shape[1]), basis_nnz=int(basis.nnz))
     model = checkpoint.build_model(config, seed=seed).train()
+    model.set_basis(basis)
     return model, torch.optim.Adam(model.parameters(), lr=1e-4), config
 
 
@@ -148,7 +158,7 @@ def train_loop_rate(template: dict, data, batch_size: int, steps: int) -> tuple[
     from soma_cli.model.losses import LossWeights
     from soma_cli.model.training import InMemoryResiduals, train
 
-    model, _, config = new_model(template, LossWeights())
+    model, _, config = new_model(template, LossWeights(magnitude_skin=MAGNITUDE_SKIN))
     arrays = {k: v for k, v in template.items() if k in SCHEMAS["canonical"].arrays}
     n = (steps + 1) * batch_size
     features, delta, mask, transforms = data
@@ -159,7 +169,8 @@ def train_loop_rate(template: dict, data, batch_size: int, steps: int) -> tuple[
         if event.kind == "batch":
             stamps.append((time.perf_counter(), time.process_time()))
 
-    train(model, source, arrays, config, epochs=1, batch_size=batch_size, progress_callback=on_event)
+    train(model, source, arrays, config, epochs=1, batch_size=batch_size, progress_callback=on_event,
+          prior_frames=PRIOR_FRAMES)
     gaps = np.diff(np.array(stamps), axis=0)
     best = 1 + int(np.argmin(gaps[1:, 0]))
     return float(gaps[best, 0]), float(gaps[best, 1]), float(gaps[0, 0])
@@ -199,17 +210,19 @@ def main() -> None:
                             args.batch_size, args.steps)
         best = min(plain, key=lambda t: t["step"])
         rows.append((label, "networks only", best["step"], best["cpu"]))
-        for name, weights in (("E_total (all energies)", LossWeights()),
-                              ("E_total, --ablate physics", ablate(LossWeights(), "physics"))):
+        for name, weights, prior_frames in (
+                ("E_total (soma train)", LossWeights(magnitude_skin=MAGNITUDE_SKIN), PRIOR_FRAMES),
+                ("E_total (all energies)", LossWeights(), None),
+                ("E_total, --ablate physics", ablate(LossWeights(), "physics"), None)):
             started = time.perf_counter()
-            objective = SomaObjective(template, weights)
+            objective = SomaObjective(template, weights, prior_frames=prior_frames)
             setup_s = time.perf_counter() - started
             model, optimizer, _ = new_model(template, weights)
             steps = timed_steps(model, optimizer, lambda *a: objective(*a)[0], data, args.batch_size, args.steps)
             best = min(steps, key=lambda t: t["step"])
             rows.append((label, name, best["step"], best["cpu"]))
             splits[label, name] = (best, setup_s)
-            if args.profile and name.startswith("E_total (all") and size == sizes[0]:
+            if args.profile and name.startswith("E_total (soma") and size == sizes[0]:
                 from torch.profiler import ProfilerActivity, profile
 
                 with profile(activities=[ProfilerActivity.CPU]) as prof:

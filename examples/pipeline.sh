@@ -8,8 +8,9 @@
 # curls and squats in both rounds, so that it ends within 20 minutes on 2 cores. SOMA_SHOTS=all (or any
 # list soma synth --shots takes) films others.
 # synth -> annotate -> bind; per shot: detect | triangulate | filter | residuals; the capture scored
-# against the subject's ground truth; train on the training shots; eval on the test shots (LBS vs SOMA,
-# with the truth); export a test motion as an OBJ sequence. The last thing printed is the evaluation table.
+# against the subject's ground truth; train soma and the closed-form linear baseline on the training shots;
+# eval on the test shots (LBS, SOMA and the linear baseline, with the truth); export a test motion as an OBJ
+# sequence. The last thing printed is the evaluation table.
 set -euo pipefail
 PRESET="${1:-demo}"
 WORK="${2:-out/$PRESET}"
@@ -56,11 +57,17 @@ train_stores=$(cat "$WORK/train.shots")
 test_stores=$(cat "$WORK/test.shots")
 first_test=$(head -n 1 "$WORK/test.shots")
 first_test=$(basename "$first_test" .residuals.zarr)
+# soma (the U-Net, trained to convergence) and the closed-form linear baseline, both without the same 10% of
+# the markers (soma eval scores those apart: interpolation between markers)
+held_out=(--holdout-markers 0.1 --seed 0)
 # shellcheck disable=SC2086  # word splitting of the store lists is intended
-soma train $train_stores --bind "$WORK/canonical.zarr" -o "$WORK/soma" --force >"$WORK/train.json"
+soma train $train_stores --bind "$WORK/canonical.zarr" "${held_out[@]}" -o "$WORK/soma" --force >"$WORK/train.json"
+# shellcheck disable=SC2086
+soma train $train_stores --bind "$WORK/canonical.zarr" "${held_out[@]}" --arch linear -o "$WORK/linear" --force \
+    >"$WORK/train_linear.json"
 mkdir -p "$WORK/export"
 soma export --model "$WORK/soma" --motion "$SUBJECT/shots/$first_test/motion.bvh" --bvh-units m \
     --format obj --layer skin --colors -o "$WORK/export/$first_test" --force >"$WORK/export.json"
 # shellcheck disable=SC2086
-soma eval --model "$WORK/soma" $test_stores --truth "$SUBJECT/truth/truth.zarr" --csv "$WORK/eval.csv" --force \
-    >"$WORK/eval.json"
+soma eval --model "$WORK/soma" --compare "$WORK/linear" $test_stores --truth "$SUBJECT/truth/truth.zarr" \
+    --csv "$WORK/eval.csv" --force >"$WORK/eval.json"

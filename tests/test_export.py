@@ -666,4 +666,5 @@ def test_bvh_to_obj_example(data, tmp_path):
     assert manifest(result)["layers"] == ["skin", "muscle"]
     files = sorted(p.name for p in (tmp_path / "objs").glob("*.obj"))
     assert len(files) == 24 and files[0] == "muscle_000000.obj" and files[-1] == "skin_000011.obj"
-    assert (tmp_path / "objs" / "skin_000004.obj").read_text().splitlines()[0].count(" ") == 6  # v x y z r g b
+    lines = (tmp_path / "objs" / "skin_000004.obj").read_text().splitlines()
+    assert next(line for line in lines if line.startswith("v ")).count(" ") == 6  # v x y z r g b

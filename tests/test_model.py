@@ -365,7 +365,7 @@ def test_objective_zero_where_it_must_be_and_lbs_compression():
     mask = torch.ones(2, 30, dtype=torch.bool)
     identity = torch.eye(4, dtype=torch.float64).expand(2, 3, 4, 4)
     total, terms = objective(zero, zero, delta, mask, identity, compute_all=True)
-    assert len(terms) == 11 and all(abs(float(v)) < 1e-20 for v in terms.values()) and float(total) < 1e-20
+    assert len(terms) == 12 and all(abs(float(v)) < 1e-20 for v in terms.values()) and float(total) < 1e-20
     # a rigid motion of the whole body keeps every posed prism
     rigid = torch.as_tensor(rigid_transforms(axis_rotation("Y", 0.8), np.array([1.0, 2, 3]))).expand(2, 3, 4, 4)
     _, terms = objective(zero, zero, delta, mask, rigid, compute_all=True)
@@ -559,7 +559,7 @@ def test_resume_gives_the_weights_of_an_uninterrupted_run(tmp_path):
         assert torch.equal(a, b), name
     epoch_event = events[-1]
     assert epoch_event.kind == "epoch" and epoch_event.frames_done == epoch_event.frames_total == 70
-    assert set(epoch_event.terms) == set(LossWeights.__dataclass_fields__)
+    assert set(epoch_event.terms) == {k for k, v in LossWeights().to_dict().items() if v}  # weight 0: not computed
     with pytest.raises(InputError, match="batch_size differ"):
         train_limb(tmp_path / "b", 4, resume=True, batch_size=8)
     with pytest.raises(InputError, match="loss_weights differ"):

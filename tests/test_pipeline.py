@@ -62,13 +62,27 @@ def test_pipeline_on_tiny_subject(tiny_subject, tmp_path):
 
     # the learning half of the main job: train on the training shot, eval on the test shot, OBJ export
     report = json.loads((work / "eval.json").read_text())
-    rows = {(row["shot"], row["method"]): row for row in report["rows"]}
-    assert ("all", "LBS") in rows and ("all", "soma") in rows
-    lbs, model = rows[("all", "LBS")], rows[("all", "soma")]
+    rows = {(row["shot"], row["method"], row["landmarks"]): row for row in report["rows"]}
+    assert ("all", "LBS", "all") in rows and ("all", "soma", "all") in rows and ("all", "linear", "all") in rows
+    lbs, model, linear = rows[("all", "LBS", "all")], rows[("all", "soma", "all")], rows[("all", "linear", "all")]
     assert lbs["observations"] == model["observations"] > 1000
     # the LBS row is the residuals' own size: |B delta| over the visible landmarks
     assert 1.0 < lbs["mpme_mm"] < 30.0 and model["mpme_mm"] > 0
     assert model["truth_skin_mean_mm"] is not None and lbs["truth_skin_mean_mm"] is not None
+    # the learning issue's tests on the held-out shot, soma train's defaults: the model learns, converged
+    config = json.loads((work / "soma" / "config.json").read_text())
+    print(f"soma: {config['training']['steps']} steps, converged {config['training']['converged']}; held-out "
+          f"shot P90 {model['p90_mm']} (LBS {lbs['p90_mm']}, linear {linear['p90_mm']}), DRE>25 {model['dre25_mm']} "
+          f"({lbs['dre25_mm']}, {linear['dre25_mm']}), true muscle layer {model['truth_muscle_layer_mean_mm']} "
+          f"({lbs['truth_muscle_layer_mean_mm']}, {linear['truth_muscle_layer_mean_mm']}) mm")
+    assert config["training"]["converged"] is True and config["training"]["stop"] == "plateau"
+    assert model["p90_mm"] <= 0.75 * lbs["p90_mm"] and model["dre25_mm"] <= 0.60 * lbs["dre25_mm"]
+    assert model["truth_muscle_layer_mean_mm"] <= 0.90 * lbs["truth_muscle_layer_mean_mm"]
+    held = rows[("all", "soma", "held-out of soma")], rows[("all", "LBS", "held-out of soma")]
+    assert held[0]["observations"] == held[1]["observations"] > 0 and held[0]["p90_mm"] < held[1]["p90_mm"]
+    regions = {(r["method"], r["field"], r["region"]): r for r in report["truth_regions"]}
+    assert regions[("soma", "muscle_layer", "suit (<= 10 cm)")]["ratio_to_none"] < 1.0
+    assert all(0 < shot["coverage_pct"] <= 100 for shot in report["shots"])
     assert "MPME" in r.stderr and "LBS" in r.stderr  # the table, last thing on stderr
     import trimesh
 

@@ -242,7 +242,7 @@ def limb_data(tmp_path_factory):
     return {"folder": folder, "bind": folder / "c.zarr", "residuals": stores, "motion": motion}
 
 
-TRAIN_OPTIONS = ["--epochs", "6", "--batch-size", "16", "--lr", "1e-3", "--seed", "3", "--arch", "linear"]
+TRAIN_OPTIONS = ["--epochs", "6", "--batch-size", "16", "--lr", "1e-3", "--seed", "3", "--arch", "mlp"]
 
 
 def test_sigkill_during_train_then_resume(limb_data, tmp_path):

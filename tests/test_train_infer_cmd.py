@@ -252,9 +252,13 @@ def test_mlp_and_linear_with_ablation_validation_and_stdin_inputs(data):
     weights = config["loss_weights"]
     assert weights["vol_muscle"] == weights["stretch_skin"] == weights["bi_muscle"] == 0.0
     assert weights["smooth_skin"] == 200.0 and weights["data"] == 50.0 and weights["tang_skin"] == 0.1
-    assert linear["validation_marker_error_mm"] is None and set(linear["loss"]) >= {"data", "total", "vol_skin"}
+    # the linear model is fitted in closed form: no steps, its ridge weight chosen on every fifth block of frames
+    assert linear["steps"] == 0 and linear["converged"] is True and linear["loss"] == {}
+    assert 0 < linear["validation_marker_error_mm"] < 20
     config = json.loads((f / "lin" / "config.json").read_text())
     assert config["architecture"] == "linear" and config["loss_weights"]["data"] == 80.0
+    fit = config["training"]["fit"]
+    assert fit["alpha"] in [float(a) for a in fit["validation_mm_by_alpha"]] and fit["chosen_on"].startswith("every")
 
 
 def test_one_muscle(data, piped):

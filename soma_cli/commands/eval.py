@@ -39,6 +39,7 @@ a default chunk of 64 frames alone is more for a template of 2,000 vertices or m
 LBS = "LBS"
 ALL_SHOTS = "all"
 ALL_MUSCLES = "all"
+ALL_LANDMARKS = "all"
 NO_MUSCLE = "(none)"
 MUSCLE_BINS = (0.1, 10_000)
 """Per-muscle summaries: 0.1 mm bins up to 1 m (quantiles to 0.05 mm); tracking has 0.01 mm bins up to 1 m."""
@@ -47,6 +48,10 @@ TRUTH_BINS = (0.01, 10_000)
 DIGITS = 4
 PAIRS = ("skin_muscle", "muscle_bone")
 TRUTH_FIELDS = ("muscle_layer", "skin", "muscles")
+REGION_FIELDS = ("muscle_layer", "skin")
+SUIT_REACH_M = 0.10
+"""The suit region: vertices within 10 cm (along the surface) of a bound landmark; beyond it, unmarked."""
+DISTANCE_BINS_M = (0.0, 0.01, 0.025, 0.05, 0.10, 0.20, float("inf"))
 HISTOGRAM_PNG = "errors_histogram.png"
 MUSCLES_PNG = "errors_by_muscle.png"
 
@@ -102,6 +107,10 @@ def evaluate(
              "of CPUs this process may use, at most the number of tasks; on a GPU, 1. 1 runs in this process. "
              "Ignored with --scheduler."),
     scheduler: Optional[str] = scheduler_option("tasks", "the models, the canonical, residuals and truth stores"),
+    allow_training_shots: bool = typer.Option(
+        False, "--allow-training-shots",
+        help="Score a model on residuals stores it was trained on (refused by default: such scores measure the "
+             "fit, not the model)."),
     force: bool = typer.Option(False, "--force", help="Replace existing --csv, --out and --plots files."),
 ) -> None:
     """Evaluate a model against the LBS baseline on residuals stores (paper section 5, supplementary
@@ -209,6 +218,9 @@ def evaluate(
             raise InputError(f"{path}: the model's joints {config.joint_names} are not the joints of {canonical_path}")
     sources = [StoreResiduals(p, canonical_store, chunk_frames) for p in residual_paths]
     shot_names = _shot_labels(sources)
+    if not allow_training_shots:
+        _refuse_training_shots(sources, model_paths, configs)
+    coverage_of = {name: _coverage(source, canonical) for name, source in zip(shot_names, sources)}
     explicit_truth = open_store(truth, "truth") if truth is not None else None
     links = [None if no_truth else _truth_link(source, canonical, canonical_store, explicit_truth, truth)
              for source in sources]
@@ -254,7 +266,8 @@ def evaluate(
 
             torch_device = _device(device)
             models = [load_model(p, device=torch_device)[0] for p in model_paths]
-            _contexts[setup.key()] = _EvalContext(template, sources, links, models, torch_device)
+            _contexts[setup.key()] = _EvalContext(template, sources, links, models, torch_device,
+                                                  [held_out_mask(c, template) for c in configs])
     per_shot = [{m: _Scores() for m in methods} for _ in sources]
     by_group = {m: [ErrorStats(*MUSCLE_BINS) for _ in range(template.n_groups if want_groups else 0)]
                 for m in methods}
@@ -284,9 +297,18 @@ def evaluate(
     info = {LBS: ("", "")}
     info.update({label: (c.architecture, c.ablation) for label, c in zip(labels, configs)})
     rows = []
+    held_labels = [label for label, c in zip(labels, configs) if (c.training or {}).get("holdout_landmarks")]
     for name, scores in [*zip(shot_names, per_shot), (ALL_SHOTS, overall)]:
         for m in methods:
             rows.append(_row(name, m, info[m], scores[m]))
+        for label in held_labels:  # the markers a model never saw, scored apart (LBS on the same ones)
+            subset = f"held-out of {label}"
+            rows.append(_tracking_row(name, LBS, info[LBS], scores[label].frames, scores[label].held_lbs, subset))
+            rows.append(_tracking_row(name, label, info[label], scores[label].frames, scores[label].held, subset))
+    region_rows = [_region_row(m, info[m], key, region, overall[m].regions[(key, region)],
+                               overall[LBS].regions[(key, region)], int(template.regions[region].sum()))
+                   for key in REGION_FIELDS for region in template.regions for m in methods
+                   if (key, region) in overall[m].regions]
     muscle_rows = []
     if by_muscle:
         for g, muscle in enumerate(template.group_names):
@@ -299,10 +321,13 @@ def evaluate(
                    for label, p, c in zip(labels, model_paths, configs)],
         "canonical": str(canonical_path),
         "shots": [{"name": name, "path": str(s.path), "frames": int(sum(s.chunk_lengths())),
-                   "truth": str(link.path) if link else None, "truth_shot": link.shot if link else None}
+                   "truth": str(link.path) if link else None, "truth_shot": link.shot if link else None,
+                   **coverage_of[name]}
                   for name, s, link in zip(shot_names, sources, links)],
         "rows": rows,
     }
+    if region_rows:
+        report["truth_regions"] = region_rows
     if by_muscle:
         report["by_muscle"] = muscle_rows
     if csv_path is not None:
@@ -313,7 +338,7 @@ def evaluate(
     if out is not None:
         write_report(out, {"kind": "evaluation", "path": str(out), **report})
     if not log.settings.quiet:
-        _print_tables(rows, muscle_rows, methods, any(links))
+        _print_tables(rows, muscle_rows, methods, any(links), region_rows, report["shots"])
     emit("evaluation", str(out) if out is not None else "-", **report)
 
 
@@ -536,6 +561,19 @@ def _muscle_rows(truth_store, canonical, canonical_store):
 # scoring
 
 
+def held_out_mask(config, template) -> "object | None":
+    """(L,) bool of the bound landmarks a model was trained without (soma train --holdout-markers), or None."""
+    import numpy as np
+
+    held = (config.training or {}).get("holdout_landmarks") or []
+    if not held:
+        return None
+    mask = np.zeros(len(template.marker_face), bool)
+    indices = np.asarray([k for k in held if isinstance(k, int) and 0 <= k < len(mask)], np.int64)
+    mask[indices] = True
+    return mask & template.bound
+
+
 class _Template:
     """The canonical arrays in the forms the metrics need, prepared once."""
 
@@ -566,6 +604,8 @@ class _Template:
         rest_skin_muscle = metrics.volume_change_percent(self.layers["skin"][None], self.layers["muscle"][None],
                                                          *self.prisms["skin_muscle"])
         self.lbs_canonical_volume_change = float(rest_skin_muscle[0])
+        self.distance = metrics.distance_to_bound_landmarks(canonical)
+        self.regions = region_masks(self.distance)
 
 
     def posed_bind_layers(self, transforms) -> dict:
@@ -583,9 +623,24 @@ class _Template:
         return {k: linear_blend_skinning(v, self.torch_weights, pose).numpy() for k, v in self.torch_layers.items()}
 
 
+def region_masks(distance) -> dict:
+    """Vertex regions by distance (m) to the nearest bound landmark: (N,) -> {name: (N,) bool}, in report
+    order: the suit region, the unmarked rest, then the DISTANCE_BINS_M bins."""
+    import numpy as np
+
+    regions = {f"suit (<= {SUIT_REACH_M * 100:g} cm)": distance <= SUIT_REACH_M,
+               f"unmarked (> {SUIT_REACH_M * 100:g} cm)": distance > SUIT_REACH_M}
+    for low, high in zip(DISTANCE_BINS_M[:-1], DISTANCE_BINS_M[1:]):
+        name = f"{low * 100:g}-{high * 100:g} cm" if np.isfinite(high) else f"> {low * 100:g} cm"
+        regions[name] = (distance > low) & (distance <= high) if low > 0 else distance <= high
+    return regions
+
+
 @dataclass
 class _Scores:
-    """The sums of one method over some frames (of one shot, or pooled)."""
+    """The sums of one method over some frames (of one shot, or pooled). held / held_lbs: the tracking and
+    DRE sums of a model and of LBS on that model's held-out landmarks (soma train --holdout-markers);
+    regions: truth ErrorStats per (field, region)."""
 
     frames: int = 0
     tracking: object = None
@@ -595,6 +650,9 @@ class _Scores:
     vertex_frames: int = 0
     volume_sum: object = None
     truth: dict = field(default_factory=dict)
+    regions: dict = field(default_factory=dict)
+    held: object = None
+    held_lbs: object = None
 
     def __post_init__(self):
         import numpy as np
@@ -607,8 +665,13 @@ class _Scores:
         self.outside = np.zeros(len(PAIRS), np.int64)
         self.volume_sum = np.zeros(len(PAIRS))
         self.truth = {k: ErrorStats(*TRUTH_BINS) for k in TRUTH_FIELDS}
+        self.regions = {}
+        self.held = _Tracking()
+        self.held_lbs = _Tracking()
 
     def merge(self, other: "_Scores") -> None:
+        from soma_cli.evaluation.metrics import ErrorStats
+
         self.frames += other.frames
         self.tracking.merge(other.tracking)
         self.dre_sum += other.dre_sum
@@ -618,6 +681,41 @@ class _Scores:
         self.volume_sum += other.volume_sum
         for key in TRUTH_FIELDS:
             self.truth[key].merge(other.truth[key])
+        for key, stats in other.regions.items():
+            self.regions.setdefault(key, ErrorStats(*TRUTH_BINS)).merge(stats)
+        self.held.merge(other.held)
+        self.held_lbs.merge(other.held_lbs)
+
+
+@dataclass
+class _Tracking:
+    """Posed marker errors of some landmarks: their ErrorStats and DRE sums."""
+
+    stats: object = None
+    dre_sum: object = None
+    dre_count: object = None
+
+    def __post_init__(self):
+        import numpy as np
+
+        from soma_cli.evaluation.metrics import DRE_THRESHOLDS_MM, ErrorStats
+
+        self.stats = self.stats if self.stats is not None else ErrorStats()
+        self.dre_sum = np.zeros(len(DRE_THRESHOLDS_MM)) if self.dre_sum is None else self.dre_sum
+        self.dre_count = np.zeros(len(DRE_THRESHOLDS_MM), np.int64) if self.dre_count is None else self.dre_count
+
+    def add(self, errors, lbs_errors) -> None:
+        from soma_cli.evaluation import metrics
+
+        self.stats.add(errors)
+        sums, counts = metrics.dynamic_region_sums(errors, lbs_errors, metrics.DRE_THRESHOLDS_MM)
+        self.dre_sum += sums
+        self.dre_count += counts
+
+    def merge(self, other: "_Tracking") -> None:
+        self.stats.merge(other.stats)
+        self.dre_sum += other.dre_sum
+        self.dre_count += other.dre_count
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -663,6 +761,7 @@ class _EvalContext:
     links: list
     models: list
     device: object
+    holdouts: list = field(default_factory=list)
 
 
 _contexts: dict = {}
@@ -683,9 +782,10 @@ def _context(setup: EvalSetup) -> _EvalContext:
         links = [None if t is None else _TruthLink(Path(t[0]), open_store(t[0], "truth"), t[1], t[2], t[3])
                  for t in setup.truth]
         device = _device(setup.device)
-        models = [load_model(p, device=device)[0] for p in setup.models]
+        loaded = [load_model(p, device=device) for p in setup.models]
         _contexts.clear()                 # one setup at a time: a worker that moves on frees the last one
-        _contexts[key] = _EvalContext(template, sources, links, models, device)
+        _contexts[key] = _EvalContext(template, sources, links, [m for m, _ in loaded], device,
+                                      [held_out_mask(c, template) for _, c in loaded])
     return _contexts[key]
 
 
@@ -705,7 +805,7 @@ def score_chunks(task: EvalTask) -> list:
         scores = {m: _Scores() for m in methods}
         by_group = {m: [ErrorStats(*MUSCLE_BINS) for _ in range(n_groups)] for m in methods}
         _score_chunk(context.sources[s], index, context.links[s], context.template, context.models, methods,
-                     scores, by_group, context.device)
+                     scores, by_group, context.device, context.holdouts)
         results.append(_packed([scores[m] for m in methods], [by_group[m] for m in methods]))
     return results
 
@@ -738,7 +838,9 @@ def _packed(scores: list, groups: list) -> tuple:
     for s in scores:
         fields = {name: getattr(s, name) for name in ("frames", "dre_sum", "dre_count", "outside", "vertex_frames",
                                                       "volume_sum")}
-        out.append((fields, _pack_stats(s.tracking), {k: _pack_stats(v) for k, v in s.truth.items()}))
+        held = [(_pack_stats(t.stats), t.dre_sum, t.dre_count) for t in (s.held, s.held_lbs)]
+        out.append((fields, _pack_stats(s.tracking), {k: _pack_stats(v) for k, v in s.truth.items()},
+                    {k: _pack_stats(v) for k, v in s.regions.items()}, held))
     return out, [[_pack_stats(g) for g in group] for group in groups]
 
 
@@ -747,19 +849,21 @@ def _unpacked(packed, methods) -> tuple[dict, dict]:
     then the models in order, as the worker scored them)."""
     scores_part, groups_part = packed
     scores, groups = {}, {}
-    for m, (fields, tracking, truth) in zip(methods, scores_part):
+    for m, (fields, tracking, truth, regions, held) in zip(methods, scores_part):
         s = _Scores()
         for name, value in fields.items():
             setattr(s, name, value)
         s.tracking = _unpack_stats(tracking)
         s.truth = {k: _unpack_stats(v) for k, v in truth.items()}
+        s.regions = {k: _unpack_stats(v) for k, v in regions.items()}
+        s.held, s.held_lbs = (_Tracking(_unpack_stats(stats), dre_sum, dre_count) for stats, dre_sum, dre_count in held)
         scores[m] = s
     for m, group in zip(methods, groups_part):
         groups[m] = [_unpack_stats(g) for g in group]
     return scores, groups
 
 
-def _score_chunk(source, index, link, template, models, methods, scores, by_group, device) -> None:
+def _score_chunk(source, index, link, template, models, methods, scores, by_group, device, holdouts=None) -> None:
     """Add one time chunk of one residuals store to every method's scores (and, when by_group holds a list
     of per-muscle ErrorStats for each method, to those)."""
     import numpy as np
@@ -798,6 +902,11 @@ def _score_chunk(source, index, link, template, models, methods, scores, by_grou
             d_skin = d_musc + outputs["d_res"].astype(np.float64)
             at_landmarks = metrics.landmark_field(d_skin, template.faces, template.marker_face, template.marker_bary)
             errors = metrics.posed_marker_errors(delta, mask, blended, at_landmarks) * 1e3
+            held = holdouts[m - 1] if holdouts else None
+            if held is not None:
+                scores[method].held.add(np.where(held[None], errors, np.nan), np.where(held[None], lbs_errors, np.nan))
+                scores[method].held_lbs.add(np.where(held[None], lbs_errors, np.nan),
+                                            np.where(held[None], lbs_errors, np.nan))
             layers = {"skin": outputs["skin"], "muscle": outputs["muscle"], "bone": posed["bone"]}
             volume_skin = metrics.volume_change_percent(template.layers["skin"] + d_skin,
                                                         template.layers["muscle"] + d_musc,
@@ -820,11 +929,63 @@ def _score_chunk(source, index, link, template, models, methods, scores, by_grou
         s.volume_sum += [float(np.sum(volume_skin)), float(np.sum(volume_bone))]
         if truth is not None:
             for key, true in truth.items():
-                s.truth[key].add(metrics.displacement_errors(true, fields[key]) * 1e3)
+                errors_mm = metrics.displacement_errors(true, fields[key]) * 1e3
+                s.truth[key].add(errors_mm)
+                if key in REGION_FIELDS:
+                    for region, vertices in template.regions.items():
+                        s.regions.setdefault((key, region), metrics.ErrorStats(*TRUTH_BINS)).add(errors_mm[:, vertices])
 
 
 # ---------------------------------------------------------------------------------------------------------
 # rows, tables, files
+
+
+def _refuse_training_shots(sources, model_paths, configs) -> None:
+    """InputError when a residuals store is one a model was trained on (its resolved path, as soma train
+    records it)."""
+    for path, config in zip(model_paths, configs):
+        trained = {str(Path(p).resolve()) for p in (config.training or {}).get("residuals") or [] if isinstance(p, str)}
+        for source in sources:
+            if str(source.path.resolve()) in trained:
+                raise InputError(f"{source.path}: model {path} was trained on this shot; scores on it measure the "
+                                 "fit, not the model. Evaluate on held-out shots, or pass --allow-training-shots")
+
+
+def _coverage(source, canonical) -> dict:
+    """The paper's coverage of one residuals store: observed bound landmark-frames over all of them."""
+    from soma_cli.evaluation.metrics import coverage
+
+    observed = possible = 0
+    for index in range(len(source.chunk_lengths())):
+        frames = slice(source.starts[index], source.stops[index])
+        seen, total = coverage(source.store["mask"][frames], canonical["marker_face"])
+        observed, possible = observed + seen, possible + total
+    return {"observed_landmark_frames": observed, "bound_landmark_frames": possible,
+            "coverage_pct": round(100.0 * observed / possible, 2) if possible else None}
+
+
+def _tracking_row(shot: str, method: str, info, frames: int, tracking: "_Tracking", landmarks: str) -> dict:
+    """A row of the tracking columns alone, for a subset of the landmarks."""
+    from soma_cli.formats.evaluation_report import COLUMNS, DRE_COLUMN_THRESHOLDS
+
+    stats = tracking.stats
+    row = dict.fromkeys(COLUMNS)
+    row.update(shot=shot, muscle=ALL_MUSCLES, landmarks=landmarks, method=method, architecture=info[0],
+               ablation=info[1], frames=int(frames), observations=int(stats.count), mpme_mm=_number(stats.mean),
+               medpme_mm=_number(stats.median), p90_mm=_number(stats.p90))
+    for k, tau in enumerate(DRE_COLUMN_THRESHOLDS):
+        count = int(tracking.dre_count[k])
+        row[f"dre{tau}_mm"] = _number(tracking.dre_sum[k] / count) if count else None
+        row[f"dre{tau}_observations"] = count
+    return row
+
+
+def _region_row(method: str, info, field_name: str, region: str, stats, lbs, vertices: int) -> dict:
+    """Truth errors of one field over one vertex region, all shots pooled, beside LBS's (predicting none)."""
+    mean, none = _number(stats.mean), _number(lbs.mean)
+    return {"shot": ALL_SHOTS, "method": method, "architecture": info[0], "ablation": info[1], "field": field_name,
+            "region": region, "vertices": vertices, "mean_mm": mean, "p90_mm": _number(stats.p90),
+            "none_mean_mm": none, "ratio_to_none": _number(mean / none) if mean is not None and none else None}
 
 
 def _number(value):
@@ -838,8 +999,9 @@ def _row(shot: str, method: str, info, s: _Scores) -> dict:
     from soma_cli.formats.evaluation_report import COLUMNS, DRE_COLUMN_THRESHOLDS
 
     row = dict.fromkeys(COLUMNS)
-    row.update(shot=shot, muscle=ALL_MUSCLES, method=method, architecture=info[0], ablation=info[1],
-               frames=int(s.frames), observations=int(s.tracking.count), mpme_mm=_number(s.tracking.mean),
+    row.update(shot=shot, muscle=ALL_MUSCLES, landmarks=ALL_LANDMARKS, method=method, architecture=info[0],
+               ablation=info[1], frames=int(s.frames), observations=int(s.tracking.count),
+               mpme_mm=_number(s.tracking.mean),
                medpme_mm=_number(s.tracking.median), p90_mm=_number(s.tracking.p90))
     for k, tau in enumerate(DRE_COLUMN_THRESHOLDS):
         count = int(s.dre_count[k])
@@ -860,8 +1022,8 @@ def _muscle_row(muscle: str, method: str, info, frames: int, stats) -> dict:
     from soma_cli.formats.evaluation_report import COLUMNS
 
     row = dict.fromkeys(COLUMNS)
-    row.update(shot=ALL_SHOTS, muscle=muscle, method=method, architecture=info[0], ablation=info[1],
-               frames=int(frames), observations=int(stats.count), mpme_mm=_number(stats.mean),
+    row.update(shot=ALL_SHOTS, muscle=muscle, landmarks=ALL_LANDMARKS, method=method, architecture=info[0],
+               ablation=info[1], frames=int(frames), observations=int(stats.count), mpme_mm=_number(stats.mean),
                medpme_mm=_number(stats.median), p90_mm=_number(stats.p90))
     return row
 
@@ -889,7 +1051,7 @@ def _cell(value, digits: int = 2) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
-def _print_tables(rows, muscle_rows, methods, with_truth: bool) -> None:
+def _print_tables(rows, muscle_rows, methods, with_truth: bool, region_rows=(), shots=()) -> None:
     from rich.console import Console
     from rich.table import Table
 
@@ -900,14 +1062,30 @@ def _print_tables(rows, muscle_rows, methods, with_truth: bool) -> None:
     for header in ("Shot", "Method", "MPME", "MedPME", "P90", "DRE >15", ">20", ">25", "Int. S->M", "Int. M->B",
                    "dVol S->M", "dVol M->B"):
         table.add_column(header, justify="left" if header in ("Shot", "Method") else "right", no_wrap=True)
-    for k, row in enumerate(rows):
-        last = k + 1 == len(rows) or rows[k + 1]["shot"] != row["shot"]
+    main = [row for row in rows if row["landmarks"] == ALL_LANDMARKS]
+    for k, row in enumerate(main):
+        last = k + 1 == len(main) or main[k + 1]["shot"] != row["shot"]
         table.add_row(row["shot"] if row["method"] == LBS else "", row["method"],
                       *[_cell(row[c]) for c in ("mpme_mm", "medpme_mm", "p90_mm", "dre15_mm", "dre20_mm", "dre25_mm",
                                                 "intersection_skin_muscle_pct", "intersection_muscle_bone_pct",
                                                 "volume_change_skin_muscle_pct", "volume_change_muscle_bone_pct")],
                       end_section=last)
     console.print(table)
+    held = [row for row in rows if row["landmarks"] != ALL_LANDMARKS]
+    if held:
+        table = Table(title="Markers held out of training (mm)", title_justify="left")
+        for header in ("Shot", "Markers", "Method", "MPME", "MedPME", "P90", "DRE >15", ">20", ">25"):
+            table.add_column(header, justify="left" if header in ("Shot", "Markers", "Method") else "right",
+                             no_wrap=True)
+        for k, row in enumerate(held):
+            last = k + 1 == len(held) or held[k + 1]["shot"] != row["shot"]
+            table.add_row(row["shot"], row["landmarks"], row["method"],
+                          *[_cell(row[c]) for c in ("mpme_mm", "medpme_mm", "p90_mm", "dre15_mm", "dre20_mm",
+                                                    "dre25_mm")], end_section=last)
+        console.print(table)
+    if shots:
+        console.print("Coverage (observed bound landmark-frames / bound landmarks x frames): " + ", ".join(
+            f"{s['name']} {_cell(s.get('coverage_pct'), 1)}%" for s in shots), highlight=False)
     if with_truth:
         table = Table(title="Against the truth: canonical displacement error, mean / P90 (mm)", title_justify="left")
         for header in ("Shot", "Method", "Muscle layer", "Skin", "Individual muscles"):
@@ -930,4 +1108,20 @@ def _print_tables(rows, muscle_rows, methods, with_truth: bool) -> None:
             mine = {r["method"]: r for r in muscle_rows if r["muscle"] == muscle}
             table.add_row(muscle, str(mine[LBS]["observations"]),
                           *[f"{_cell(mine[m]['mpme_mm'])} / {_cell(mine[m]['p90_mm'])}" for m in methods])
+        console.print(table)
+    if region_rows:
+        table = Table(title="Against the truth by region, all shots: mean error mm (fraction of predicting none)",
+                      title_justify="left")
+        table.add_column("Field", no_wrap=True)
+        table.add_column("Region", no_wrap=True)
+        table.add_column("Vertices", justify="right")
+        for m in methods:
+            table.add_column(m, justify="right", no_wrap=True)
+        keys = list(dict.fromkeys((r["field"], r["region"]) for r in region_rows))
+        for k, (field_name, region) in enumerate(keys):
+            mine = {r["method"]: r for r in region_rows if (r["field"], r["region"]) == (field_name, region)}
+            last = k + 1 == len(keys) or keys[k + 1][0] != field_name
+            table.add_row(field_name, region, str(mine[LBS]["vertices"]),
+                          *[f"{_cell(mine[m]['mean_mm'])} ({_cell(mine[m]['ratio_to_none'])})" if m in mine else "-"
+                            for m in methods], end_section=last)
         console.print(table)

@@ -325,3 +325,26 @@ def muscle_groups(muscle_of, n_muscles: int) -> list[np.ndarray]:
     groups = [np.flatnonzero(muscle_of == k) for k in range(n_muscles)]
     groups.append(np.flatnonzero((muscle_of < 0) | (muscle_of >= n_muscles)))
     return groups
+
+
+# ---------------------------------------------------------------------------------------------------------
+# where the markers are
+
+
+def distance_to_bound_landmarks(canonical: dict) -> np.ndarray:
+    """Distance (m, along the skin's edges) from every vertex to the nearest bound landmark of a canonical
+    template (skin (N, 3), faces, marker_face (L,), marker_bary (L, 3)) -> (N,); inf when none is bound."""
+    from soma_cli.model.basis import distance_to_points, landmark_positions
+
+    marker_face = np.asarray(canonical["marker_face"], np.int64)
+    bound = np.flatnonzero(marker_face >= 0)
+    points = landmark_positions(canonical["skin"], canonical["faces"], marker_face, canonical["marker_bary"])
+    return distance_to_points(canonical["skin"], canonical["faces"], marker_face[bound], points[bound])
+
+
+def coverage(mask, marker_face) -> tuple[int, int]:
+    """The paper's coverage of a shot: (observed bound landmark-frames, bound landmarks x frames) from its
+    visibility mask (T, L) and the template's marker_face (L,) (-1 = not bound)."""
+    bound = np.asarray(marker_face) >= 0
+    mask = np.asarray(mask, bool)
+    return int(mask[:, bound].sum()), int(bound.sum()) * int(mask.shape[0])

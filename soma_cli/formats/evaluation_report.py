@@ -16,7 +16,7 @@ from soma_cli.formats.textfile import write_text_atomic
 DRE_COLUMN_THRESHOLDS = (15, 20, 25)
 """The DRE thresholds (mm) the column names carry: dre15_mm, dre20_mm, dre25_mm."""
 
-COLUMNS = ["shot", "muscle", "method", "architecture", "ablation", "frames", "observations", "mpme_mm", "medpme_mm",
+COLUMNS = ["shot", "muscle", "landmarks", "method", "architecture", "ablation", "frames", "observations", "mpme_mm", "medpme_mm",
            "p90_mm", *[f"dre{t}_mm" for t in DRE_COLUMN_THRESHOLDS],
            *[f"dre{t}_observations" for t in DRE_COLUMN_THRESHOLDS], "intersection_skin_muscle_pct",
            "intersection_muscle_bone_pct", "volume_change_skin_muscle_pct", "volume_change_muscle_bone_pct",
@@ -35,10 +35,18 @@ FORMAT_DOC = ("Evaluation report (soma eval)", """
         the canonical store the models were trained on.
     shots
         list of objects name (the row label: the residuals store's shot attribute, made unique), path,
-        frames, truth (the truth store used, or null), truth_shot (its shot, or null).
+        frames, truth (the truth store used, or null), truth_shot (its shot, or null), and the paper's
+        coverage: observed_landmark_frames (visible bound landmark-frames), bound_landmark_frames (bound
+        landmarks x frames) and coverage_pct (their ratio, %).
     rows
         list of row objects, for each shot and then "all" (every shot pooled), one per method: "LBS" first,
         then the models in order.
+    truth_regions
+        with a truth store: the canonical displacement errors over vertex regions, all shots pooled: objects
+        shot ("all"), method, architecture, ablation, field (muscle_layer, skin), region ("suit (<= 10 cm)":
+        vertices within 10 cm along the skin of a bound landmark, "unmarked (> 10 cm)" the rest, then bins of
+        that distance), vertices, mean_mm, p90_mm, none_mean_mm (the error of predicting no displacement,
+        LBS's) and ratio_to_none (mean_mm / none_mean_mm).
     by_muscle
         with --by-muscle: rows per muscle of the canonical store ("(none)": landmarks under no muscle), all
         shots pooled; only the tracking columns are filled.
@@ -49,9 +57,10 @@ FORMAT_DOC = ("Evaluation report (soma eval)", """
     the by_muscle rows; an empty cell where JSON has null: no observation, or no truth). Numbers are
     rounded to 4 decimals.
 
-    shot, muscle, method
-        the shot ("all" for pooled rows), the muscle ("all" outside by_muscle), the method ("LBS" or a
-        model's name).
+    shot, muscle, landmarks, method
+        the shot ("all" for pooled rows), the muscle ("all" outside by_muscle), the landmarks scored ("all",
+        or "held-out of NAME": the markers model NAME was trained without, soma train --holdout-markers; such
+        rows fill the tracking columns only, for LBS and that model), the method ("LBS" or a model's name).
     architecture, ablation
         the model's (empty for LBS).
     frames, observations

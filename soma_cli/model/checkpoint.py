@@ -69,6 +69,9 @@ class ModelConfig:
     widths: list[int] = field(default_factory=lambda: [512, 1024, 1024])
     dropout: float = 0.1
     training: dict = field(default_factory=dict)
+    n_controls: int = 0  # control vertices of the output basis (0: one output per vertex)
+    basis_nnz: int = 0  # stored entries of the output basis
+    linear_path: bool = False  # mlp / unet: a linear map of the pose added to the output (networks.py)
 
     def to_dict(self) -> dict:
         return {"format": MODEL_FORMAT, "format_version": MODEL_FORMAT_VERSION, **asdict(self)}
@@ -114,6 +117,14 @@ class ModelConfig:
             problems.append(f"ablation {_short(config.ablation)} is not one of {', '.join(ABLATIONS)}")
         if not isinstance(config.canonical_digest, str) or len(config.canonical_digest) != 64:
             problems.append("canonical_digest must be a sha256 hex digest")
+        if not (_is_int(config.n_controls) and _is_int(config.basis_nnz) and config.n_controls >= 0
+                and config.basis_nnz >= 0 and (config.n_controls == 0) == (config.basis_nnz == 0)
+                and _is_int(config.n_vertices) and config.n_controls <= config.n_vertices
+                and config.basis_nnz <= config.n_controls * config.n_vertices):
+            problems.append(f"n_controls {_short(config.n_controls)} and basis_nnz {_short(config.basis_nnz)} do "
+                            "not describe an output basis of the template")
+        if not isinstance(config.linear_path, bool):
+            problems.append(f"linear_path must be true or false, got {_short(config.linear_path)}")
         if not isinstance(config.training, dict):
             problems.append(f"training must be an object (the training record), got {_short(config.training)}")
         if not isinstance(config.loss_weights, dict):
@@ -190,7 +201,8 @@ def build_model(config: ModelConfig, seed: int | None = None):
     if seed is not None:
         torch.manual_seed(int(seed))
     return SomaModel(config.n_features, config.n_vertices, config.architecture, tuple(config.widths),
-                     float(config.dropout))
+                     float(config.dropout), int(config.n_controls), int(config.basis_nnz),
+                     bool(config.linear_path))
 
 
 # ---------------------------------------------------------------------------------------------------------

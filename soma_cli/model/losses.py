@@ -3,6 +3,7 @@
     E_total = lambda_data E_data + sum over layers l in {M, S} of
               lambda_smooth^l E_smooth^l + lambda_bi^l E_bi^l + lambda_stretch^l E_stretch^l
               + lambda_tang^l E_tang^l + lambda_vol^l E_vol^l
+              [+ lambda_mag E_mag^S: soma's addition, the layer split; see `magnitude_energy`]
 
 Symbols: B frames, N vertices per layer, L landmarks, E edges, F faces, J joints. D_M = D_musc and
 D_S = D_res (the paper's shorthand) are the canonical displacement fields, D_skin = D_musc + D_res.
@@ -44,7 +45,6 @@ from dataclasses import asdict, dataclass, fields, replace
 import numpy as np
 import torch
 
-from soma_cli.body.lbs import linear_blend_skinning
 from soma_cli.geometry.mesh_ops import (face_areas, layer_prism_volumes, uniform_laplacian, unique_edges,
                                         vertex_normals, voronoi_areas)
 
@@ -331,6 +331,23 @@ def tangential_energy(displacement, normals, areas):
     return _per_frame(tangential, areas)
 
 
+def magnitude_energy(displacement, areas):
+    """E_mag for the skin residual: how far the skin moves apart from the muscle layer beneath it, per frame.
+
+    displacement: (N, 3, B) vertex-major D_res; areas: (N,) vertex areas A_v (Voronoi), normalised to sum 1.
+    Returns (B,):
+
+        E_mag = sum_v A_v || D_res,v ||^2
+
+    Not one of the paper's energies. The markers see only D_skin = D_musc + D_res, so how the motion is split
+    between the layers is decided by the priors alone; at the paper's weights the split is arbitrary (measured
+    on the demo subject: 1.27 mm in D_musc, 1.08 mm in D_res, where the synthetic truth's muscle layer carries
+    nearly all of it). E_mag makes the skin ride on the muscle layer unless the other energies (the skin's
+    cheaper tangential term: sliding) say otherwise. Zero for D_res = 0.
+    """
+    return _per_frame(displacement, areas)
+
+
 def rest_prisms(outer_bind: np.ndarray, inner_bind: np.ndarray, faces: np.ndarray):
     """The valid prisms P* of a layer pair and their rest volumes: (N, 3), (N, 3), (F, 3) ->
     (faces* (F*, 3), rest_volumes* (F*,), eps).
@@ -376,7 +393,8 @@ def volume_energy(outer, inner, prisms: PrismOperators, rest_volumes, eps: float
 class LossWeights:
     """The lambdas of E_total, defaults from the supplementary "Loss Formulation and Regularization Weights".
     `vol_skin` is the skin->muscle (subcutaneous) prisms, canonical space; `vol_muscle` the muscle->bone
-    prisms, posed space."""
+    prisms, posed space. `magnitude_skin` weighs E_mag of D_res (`magnitude_energy`), not one of the
+    paper's energies: 0 here (the paper's objective); `soma train` sets its own default (the layer split)."""
 
     data: float = 50.0
     smooth_muscle: float = 100.0
@@ -389,6 +407,7 @@ class LossWeights:
     tang_skin: float = 0.1
     vol_muscle: float = 1000.0
     vol_skin: float = 1000.0
+    magnitude_skin: float = 0.0
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -440,6 +459,11 @@ class SomaObjective:
     prisms. terms holds each unweighted energy (batch mean) under its LossWeights name; energies whose
     weight is 0 are skipped unless compute_all.
 
+    prior_frames: when set and a batch has more frames (and not compute_all), every energy but E_data is
+    evaluated on that many of its frames, drawn at random with torch's generator: an unbiased estimate of
+    the batch mean at a fraction of the cost (soma train's choice; the priors cost 3x the networks at the
+    demo's size when evaluated on all 128 frames).
+
     Which field each energy sees (the paper's): E_smooth, E_bi, E_tang on D_M = D_musc (muscle-layer
     mass/normals) and D_S = D_res (skin-layer mass/normals); E_stretch on the deformed canonical layers
     M_bind + D_musc and S_bind + D_skin against their bind edge lengths; E_vol on the skin->muscle prisms
@@ -447,11 +471,13 @@ class SomaObjective:
     (LBS(M_bind + D_musc) over LBS(B_bind)) in posed space, both against the bind-pose prism volumes.
     """
 
-    def __init__(self, canonical: dict, weights: LossWeights, *, device="cpu", dtype=torch.float32):
+    def __init__(self, canonical: dict, weights: LossWeights, *, device="cpu", dtype=torch.float32, landmarks=None,
+                 prior_frames: int | None = None):
         faces = np.asarray(canonical["faces"], dtype=np.int64)
         layers = {name: np.asarray(canonical[name], np.float64) for name in ("skin", "muscle", "bone")}
         n_vertices = layers["skin"].shape[0]
         self.weights = weights
+        self.prior_frames = int(prior_frames) if prior_frames else None
         self.device = torch.device(device)
         self.dtype = dtype
 
@@ -476,8 +502,14 @@ class SomaObjective:
             kept, rest, eps = rest_prisms(layers[outer], layers[inner], faces)
             self.prisms[pair] = (PrismOperators.of(kept, n_vertices), tensor(rest), float(eps))
         self.skin_weights = tensor(canonical["skin_weights"])
+        # ~2.4 joints per vertex on the bundled body: blending through the sparse weights is ~10x cheaper
+        self.blend_weights = SparseOperator(np.asarray(canonical["skin_weights"], np.float64))
         marker_face = np.asarray(canonical["marker_face"], dtype=np.int64)
         bound = marker_face >= 0
+        if landmarks is not None:  # the data term sees only these (held-out markers are left out)
+            chosen = np.zeros_like(bound)
+            chosen[np.asarray(landmarks, np.int64)] = True
+            bound = bound & chosen
         self.marker_bound = tensor(bound, torch.bool)
         bary = np.where(bound[:, None], np.nan_to_num(np.asarray(canonical["marker_bary"], np.float64)), 0.0)
         self.interpolation = marker_interpolation(faces[np.maximum(marker_face, 0)], bary, n_vertices)
@@ -490,12 +522,19 @@ class SomaObjective:
         errors = torch.linalg.vector_norm(predicted - torch.nan_to_num(delta.to(predicted.dtype)), dim=-1)
         return torch.where(counted, errors, torch.zeros_like(errors)), counted
 
-    def _posed_vertex_major(self, points, transforms):
-        """LBS of (N, 3, B) or (N, 3, 1) canonical points with (B, J, 4, 4) -> (N, 3, B)."""
-        frame_major = points.permute(2, 0, 1)
-        if frame_major.shape[0] == 1:
-            frame_major = frame_major[0]
-        return vertex_major(linear_blend_skinning(frame_major, self.skin_weights, transforms))
+    def _blended(self, transforms):
+        """The blended transforms sum_j w_vj [R_j t_j] of every vertex: (B, J, 4, 4) -> (N, 3, 4, B), no grad
+        (they do not depend on the model)."""
+        with torch.no_grad():
+            top = transforms[:, :, :3, :].permute(1, 2, 3, 0).reshape(transforms.shape[1], -1)  # (J, 12 B)
+            return self.blend_weights.matmul(top.contiguous()).view(-1, 3, 4, transforms.shape[0])
+
+    @staticmethod
+    def _posed(blended, points):
+        """LBS of vertex-major canonical points (N, 3, B) or (N, 3, 1) with blended (N, 3, 4, B) -> (N, 3, B):
+        sum_k A[:, :, k] p_k + A[:, :, 3], differentiable in the points."""
+        return (blended[:, :, 0] * points[:, None, 0] + blended[:, :, 1] * points[:, None, 1]
+                + blended[:, :, 2] * points[:, None, 2] + blended[:, :, 3])
 
     def __call__(self, d_musc, d_res, delta, mask, transforms, compute_all: bool = False):
         w = self.weights
@@ -506,6 +545,13 @@ class SomaObjective:
         if wanted["data"]:
             visible = mask.to(torch.bool) & self.marker_bound
             terms["data"] = data_energy(d_skin, delta.to(self.dtype), visible, self.interpolation).mean()
+        n_frames = d_musc.shape[0]
+        if self.prior_frames and n_frames > self.prior_frames and not compute_all:
+            # the priors' batch mean estimated on a random subset of the frames (torch's generator: seeded)
+            chosen = torch.randperm(n_frames, device=d_musc.device)[:self.prior_frames].sort().values
+            fields_of = {k: v[..., chosen] for k, v in fields_of.items()}
+            d_skin = fields_of["muscle"] + fields_of["skin"]
+            transforms = transforms[chosen]
         for layer, field in fields_of.items():
             if wanted[f"smooth_{layer}"]:
                 terms[f"smooth_{layer}"] = smoothness_energy(field, self.laplacian, self.mass[layer]).mean()
@@ -513,6 +559,8 @@ class SomaObjective:
                 terms[f"bi_{layer}"] = biharmonic_energy(field, self.laplacian, self.mass[layer]).mean()
             if wanted[f"tang_{layer}"]:
                 terms[f"tang_{layer}"] = tangential_energy(field, self.normals[layer], self.areas[layer]).mean()
+        if wanted["magnitude_skin"]:
+            terms["magnitude_skin"] = magnitude_energy(fields_of["skin"], self.areas["skin"]).mean()
         deformed = {"muscle": self.bind["muscle"] + fields_of["muscle"], "skin": self.bind["skin"] + d_skin}
         for layer in ("muscle", "skin"):
             if wanted[f"stretch_{layer}"]:
@@ -523,10 +571,10 @@ class SomaObjective:
             terms["vol_skin"] = volume_energy(deformed["skin"], deformed["muscle"], prisms, rest, eps).mean()
         if wanted["vol_muscle"]:
             prisms, rest, eps = self.prisms["muscle"]
-            posed = transforms.to(self.dtype)
+            blended = self._blended(transforms.to(self.dtype))
             with torch.no_grad():
-                bone = self._posed_vertex_major(self.bind["bone"], posed)
-            muscle = self._posed_vertex_major(deformed["muscle"], posed)
+                bone = self._posed(blended, self.bind["bone"])
+            muscle = self._posed(blended, deformed["muscle"])
             terms["vol_muscle"] = volume_energy(muscle, bone, prisms, rest, eps).mean()
         total = sum(getattr(w, name) * value for name, value in terms.items())
         if not isinstance(total, torch.Tensor):

@@ -24,10 +24,11 @@ never interrupted (same device, same thread count).
 
 from __future__ import annotations
 
+import math
 import re
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Protocol, Sequence
 
@@ -38,8 +39,8 @@ from soma_cli.errors import InputError
 from soma_cli.model.checkpoint import (ModelConfig, canonical_digest, load_training_checkpoint,
                                       read_training_state, save_training_checkpoint)
 from soma_cli.model.losses import LossWeights, SomaObjective
+from soma_cli.model.schedule import EPOCHS, Schedule, plateau_reached
 
-EPOCHS = 20
 BATCH_SIZE = 128
 LEARNING_RATE = 1e-4
 GRAD_CLIP = 1.0
@@ -119,6 +120,45 @@ class ChainedResiduals:
         return self.sources[s].read_chunk(i)
 
 
+class FrameSplit:
+    """One part of a ResidualSource split in time: every fifth block of `block` consecutive frames (counted
+    over the source's frames in order) is the "validation" part, the other frames the "training" part. The
+    frames a model stops on, when no validation shots are given. block None: `split_block` of the source."""
+
+    def __init__(self, source: ResidualSource, part: str, block: int | None = None, every: int = 5):
+        if part not in ("training", "validation"):
+            raise ValueError(f"part must be training or validation, got {part!r}")
+        block = split_block(sum(source.chunk_lengths())) if block is None else int(block)
+        self.source, self.name = source, f"{source.name} ({part} frames)"
+        self.parts = []  # (chunk index of the source, frame indices kept in it)
+        start = 0
+        for index, n in enumerate(source.chunk_lengths()):
+            frames = np.arange(start, start + n)
+            held = (frames // block) % every == every - 1
+            kept = np.flatnonzero(held if part == "validation" else ~held)
+            if kept.size:
+                self.parts.append((index, kept))
+            start += n
+
+    def chunk_lengths(self) -> list[int]:
+        return [len(kept) for _, kept in self.parts]
+
+    def read_chunk(self, index: int) -> "ResidualChunk":
+        chunk_index, kept = self.parts[index]
+        return self.source.read_chunk(chunk_index).take(kept)
+
+    @staticmethod
+    def possible(n_frames: int) -> bool:
+        """Whether n_frames are enough to split (both parts non-empty, two validation blocks)."""
+        return n_frames >= 20
+
+
+def split_block(n_frames: int) -> int:
+    """Frames per block of a FrameSplit: 25 (one second at the paper's 25 Hz), fewer for short sources so
+    that every fifth block still holds a tenth of the frames in two blocks or more."""
+    return int(min(25, max(1, n_frames // 10)))
+
+
 @dataclass
 class TrainingEvent:
     """What `progress_callback` receives: after every batch (kind "batch": this batch's energies) and every
@@ -134,6 +174,7 @@ class TrainingEvent:
     terms: dict[str, float]
     validation: dict[str, float] | None = None
     seconds: float = 0.0
+    step: int = 0  # optimisation steps so far
 
 
 def epoch_batches(chunk_lengths: Sequence[int], batch_size: int, buffer_frames: int, rng: np.random.Generator):
@@ -263,20 +304,117 @@ def _model_settings(config: dict) -> dict:
     return {k: v for k, v in config.items() if k != "training"}
 
 
-def train(model, data_source: ResidualSource, canonical: dict, config: ModelConfig, *, epochs: int = EPOCHS,
-          batch_size: int = BATCH_SIZE, lr: float = LEARNING_RATE, clip: float = GRAD_CLIP, seed: int = 0,
-          device="cpu", checkpoint_dir=None, resume: bool = False,
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (a non-finite loss or gradient): the message names the step and the energy."""
+
+
+def _learning_rate(schedule: Schedule, base: float, step: int, reductions: int) -> float:
+    """The learning rate of 0-based optimisation step `step` after `reductions` plateau cuts."""
+    if schedule.kind == "epochs":
+        return base
+    warm = min(1.0, (step + 1) / schedule.warmup_steps) if schedule.warmup_steps > 0 else 1.0
+    return base * warm * schedule.factor ** reductions
+
+
+def _steps_per_epoch(lengths: Sequence[int], batch_size: int, buffer_frames: int) -> int:
+    plan = epoch_batches(lengths, batch_size, buffer_frames, np.random.default_rng(0))
+    return sum(len(batches) for _, batches in plan)
+
+
+def _non_finite(total, terms: dict, params) -> str | None:
+    """The energy (or 'gradient') that is not finite, or None."""
+    if not bool(torch.isfinite(total)):
+        bad = [k for k, v in terms.items() if not bool(torch.isfinite(v))]
+        return f"energy {bad[0]}" if bad else "E_total"
+    for p in params:
+        if p.grad is not None and not bool(torch.isfinite(p.grad).all()):
+            return "gradient"
+    return None
+
+
+def new_model(canonical: dict, joint_names: Sequence[str], *, architecture: str = "unet",
+              weights: LossWeights | None = None, ablation: str = "none", landmarks=None, reach: float | None = None,
+              seed: int = 0, linear_path: bool | None = None):
+    """A fresh SomaModel with its output basis for a template, and its ModelConfig.
+
+    canonical: canonical-store arrays; landmarks: the training landmarks (default: every bound one); reach:
+    the basis's anchor distance (default basis.REACH_M); weights: LossWeights (default LossWeights() with
+    soma's E_mag weight); linear_path: mlp / unet with a linear path (default: yes; see networks.py).
+    Returns (model, config, anchors (A,) vertex indices of the basis)."""
+    from soma_cli.model.basis import REACH_M, output_basis
+    from soma_cli.model.checkpoint import build_model
+    from soma_cli.model.schedule import MAGNITUDE_SKIN
+
+    if weights is None:
+        weights = LossWeights(magnitude_skin=MAGNITUDE_SKIN)
+    if landmarks is None:
+        landmarks = np.flatnonzero(np.asarray(canonical["marker_face"]) >= 0)
+    basis, _, anchors = output_basis(canonical, landmarks, reach=REACH_M if reach is None else reach)
+    config = ModelConfig(architecture, 9 * (len(joint_names) - 1), int(np.asarray(canonical["skin"]).shape[0]),
+                         list(joint_names), canonical_digest(canonical), weights.to_dict(), ablation,
+                         n_controls=int(basis.shape[1]), basis_nnz=int(basis.nnz),
+                         linear_path=architecture != "linear" and linear_path is not False)
+    model = build_model(config, seed=seed)
+    model.set_basis(basis)
+    return model, config, anchors
+
+
+def fit(model, data_source: ResidualSource, canonical: dict, config: ModelConfig, *, landmarks=None,
+        validation_source: ResidualSource | None = None, **options) -> tuple[list[dict], dict]:
+    """What soma train does with a built model (`new_model`): the closed-form fit of a linear model, or for
+    the networks: validation frames split off the training data when no validation source is given
+    (`FrameSplit`), the linear path started from the closed-form fit (unless resuming), then `train`.
+
+    options: those of `train` (schedule, lr, batch_size, seed, checkpoint_dir, resume, ...). Returns (the
+    history of `train`, or [] for a linear model, and the training record's entries of the fit: the linear
+    fit, the validation frames)."""
+    from soma_cli.model.linear_fit import fit_linear_model
+
+    if landmarks is None:
+        landmarks = np.flatnonzero(np.asarray(canonical["marker_face"]) >= 0)
+    record: dict = {}
+    if model.architecture == "linear":
+        record["fit"] = fit_linear_model(model, data_source, canonical, landmarks, validation_source)
+        return [], record
+    frames = sum(data_source.chunk_lengths())
+    if validation_source is None and FrameSplit.possible(frames):
+        # no validation shots: stop on frames of the training shots the networks never see
+        data_source, validation_source = FrameSplit(data_source, "training"), FrameSplit(data_source, "validation")
+        record["validation_frames"] = f"every fifth block of {split_block(frames)} frames of the training shots"
+    record["training_frames"] = int(sum(data_source.chunk_lengths()))
+    if config.linear_path and not options.get("resume"):
+        record["linear_start"] = fit_linear_model(model, data_source, canonical, landmarks, validation_source)
+    history = train(model, data_source, canonical, config, landmarks=landmarks, validation_source=validation_source,
+                    **options)
+    return history, record
+
+
+def train(model, data_source: ResidualSource, canonical: dict, config: ModelConfig, *, epochs: int | None = None,
+          schedule: Schedule | None = None, batch_size: int = BATCH_SIZE, lr: float = LEARNING_RATE,
+          clip: float = GRAD_CLIP, seed: int = 0, device="cpu", checkpoint_dir=None, resume: bool = False,
           progress_callback: Callable[[TrainingEvent], None] | None = None,
           validation_source: ResidualSource | None = None, buffer_frames: int = BUFFER_FRAMES,
-          keep_last: int = 1) -> list[dict]:
+          keep_last: int = 1, landmarks=None, prior_frames: int | None = None) -> list[dict]:
     """Train `model` (a SomaModel, in place) on `data_source` with E_total of `config.loss_weights`.
 
-    canonical: canonical-store arrays (see SomaObjective). checkpoint_dir: where a checkpoint folder
-    epoch-NNNN is written after every epoch (the newest `keep_last` kept); with resume=True training
-    continues after the newest one there (or starts afresh when there is none), and its hyper-parameters
-    must match. Returns the history: one dict per completed epoch with "epoch" (1-based), "train" (energy
-    means), "validation" (evaluate() on validation_source, or None), "seconds".
+    canonical: canonical-store arrays (see SomaObjective). schedule: a Schedule (default: the paper's
+    constant-rate `epochs` when `epochs` is given, else Schedule()). landmarks: the landmark indices the data
+    term sees (default: every bound landmark; held-out markers are left out). checkpoint_dir: where a
+    checkpoint folder epoch-NNNN is written after every round (the newest `keep_last` kept); with resume=True
+    training continues after the newest one there (or starts afresh when there is none), and its settings
+    must match. prior_frames: frames of each batch the priors are evaluated on (SomaObjective; None: all).
+    Returns the history: one dict per completed round with "epoch" (1-based, the round's last),
+    "step" (optimisation steps so far), "lr", "train" (energy means), "validation" (evaluate() on
+    validation_source, or None), "monitored", "seconds"; the last dict also has "converged" (bool) and
+    "stop" (why training ended). Raises TrainingError at a non-finite loss or gradient (the checkpoints
+    of the rounds before are kept).
     """
+    if schedule is None:
+        schedule = Schedule(kind="epochs", epochs=int(epochs)) if epochs is not None else Schedule()
+    elif epochs is not None:
+        schedule = replace(schedule, epochs=int(epochs))
     if batch_size < 2:
         raise ValueError("batch_size must be >= 2 (BatchNorm needs two frames)")
     if (model.n_features, model.n_vertices) != (config.n_features, config.n_vertices):
@@ -289,7 +427,7 @@ def train(model, data_source: ResidualSource, canonical: dict, config: ModelConf
         raise ValueError("config.canonical_digest is not canonical_digest(canonical): set it from this template")
     device = torch.device(device)
     weights = LossWeights.from_dict(config.loss_weights)
-    objective = SomaObjective(canonical, weights, device=device)
+    objective = SomaObjective(canonical, weights, device=device, landmarks=landmarks, prior_frames=prior_frames)
     n_landmarks = int(np.asarray(canonical["marker_face"]).shape[0])
     n_joints = int(np.asarray(canonical["skin_weights"]).shape[1])
     lengths = [int(n) for n in data_source.chunk_lengths()]
@@ -299,64 +437,143 @@ def train(model, data_source: ResidualSource, canonical: dict, config: ModelConf
     model.to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     hyper = {"batch_size": int(batch_size), "lr": float(lr), "clip": float(clip), "seed": int(seed),
-             "buffer_frames": int(buffer_frames), "frames": frames_total, "chunks": lengths}
+             "buffer_frames": int(buffer_frames), "frames": frames_total, "chunks": lengths,
+             "schedule": schedule.to_dict(), "prior_frames": prior_frames}
+    per_epoch = _steps_per_epoch(lengths, batch_size, buffer_frames)
+    epochs_per_round = 1 if schedule.kind == "epochs" else max(1, math.ceil(schedule.round_steps / per_epoch))
     history: list[dict] = []
-    start_epoch = 0
+    start_epoch, step = 0, 0
+    plateau = {"best": math.inf, "bad": 0, "reductions": 0}
     root = Path(checkpoint_dir) if checkpoint_dir is not None else None
     if root is not None and resume and (last := latest_checkpoint(root)) is not None:
         state = read_training_state(last)
         made = {**(state.get("hyper") or {}), **_model_settings(state.get("config") or {})}
         wanted = {**hyper, **_model_settings(config.to_dict())}
-        changed = sorted(k for k in wanted if made.get(k) != wanted[k])
+        changed = sorted(k for k in wanted if made.get(k) != wanted[k] and not
+                         (k == "schedule" and _only_length_differs(made.get(k), wanted[k])))
         if changed:
             raise InputError(f"{last}: checkpoint was made with other settings ({', '.join(changed)} differ); "
                              "rerun with the same data and options, or start without --resume")
         load_training_checkpoint(last, model, optimizer)
         start_epoch, history = int(state["epoch"]), list(state["history"])
+        step = int(state.get("step", start_epoch * per_epoch))
+        plateau = dict(state.get("plateau") or plateau)
+        if history and history[-1].get("stop") == "plateau":
+            return _finished(history, schedule)
+        if history:  # a run that ended by its length goes on: its last round is no longer the last
+            history[-1].pop("stop", None)
+            history[-1].pop("converged", None)
     if root is not None:
         root.mkdir(parents=True, exist_ok=True)
     params = [p for p in model.parameters() if p.requires_grad]
-    for epoch in range(start_epoch, epochs):
+    max_epochs = schedule.epochs if schedule.kind == "epochs" else math.ceil(schedule.max_steps / per_epoch)
+    epoch = start_epoch
+    stop = None
+    while epoch < max_epochs and stop is None:
         began = time.perf_counter()
         model.train()
-        rng = np.random.default_rng([int(seed), epoch])
-        torch.manual_seed(_epoch_seed(seed, epoch))
         means = _Means()
-        frames_done = 0
-        for chunks, batches in epoch_batches(lengths, batch_size, buffer_frames, rng):
-            parts = []
-            for index in chunks:
-                chunk = data_source.read_chunk(index)
-                _check_chunk(chunk, data_source.name, index, config.n_features, n_landmarks, n_joints)
-                parts.append(chunk)
-            buffer = ResidualChunk.concatenate(parts)
-            for frames in batches:
-                batch = _Batch(buffer.take(frames), device)
-                d_musc, d_res = model(batch.features)
-                total, terms = objective(d_musc, d_res, batch.delta, batch.mask, batch.transforms)
-                optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                if clip > 0:
-                    torch.nn.utils.clip_grad_norm_(params, clip)
-                optimizer.step()
-                values = {k: float(v.detach()) for k, v in terms.items()}
-                means.add({"total": float(total.detach()), **values}, len(frames))
-                frames_done += len(frames)
-                if progress_callback is not None:
-                    progress_callback(TrainingEvent("batch", epoch, epochs, frames_done, frames_total,
-                                                    float(total.detach()), values))
+        round_last = min(max_epochs, epoch + epochs_per_round)
+        while epoch < round_last and stop is None:
+            if schedule.kind == "plateau" and step >= schedule.max_steps:  # whole epochs: resuming stays exact
+                stop = "max_steps"
+                break
+            rng = np.random.default_rng([int(seed), epoch])
+            torch.manual_seed(_epoch_seed(seed, epoch))
+            frames_done = 0
+            for chunks, batches in epoch_batches(lengths, batch_size, buffer_frames, rng):
+                parts = []
+                for index in chunks:
+                    chunk = data_source.read_chunk(index)
+                    _check_chunk(chunk, data_source.name, index, config.n_features, n_landmarks, n_joints)
+                    parts.append(chunk)
+                buffer = ResidualChunk.concatenate(parts)
+                for frames in batches:
+                    rate = _learning_rate(schedule, lr, step, plateau["reductions"])
+                    for group in optimizer.param_groups:
+                        group["lr"] = rate
+                    batch = _Batch(buffer.take(frames), device)
+                    d_musc, d_res = model(batch.features)
+                    total, terms = objective(d_musc, d_res, batch.delta, batch.mask, batch.transforms)
+                    optimizer.zero_grad(set_to_none=True)
+                    total.backward()
+                    bad = _non_finite(total, terms, params)
+                    if bad is not None:
+                        raise TrainingError(f"step {step + 1} (epoch {epoch + 1}): {bad} is not finite; training "
+                                            "stopped, the last round's checkpoint is kept. Check the residuals "
+                                            "(soma info --verify) or lower --lr")
+                    if clip > 0:
+                        torch.nn.utils.clip_grad_norm_(params, clip)
+                    optimizer.step()
+                    step += 1
+                    values = {k: float(v.detach()) for k, v in terms.items()}
+                    means.add({"total": float(total.detach()), **values}, len(frames))
+                    frames_done += len(frames)
+                    if progress_callback is not None:
+                        progress_callback(TrainingEvent("batch", epoch, max_epochs, frames_done, frames_total,
+                                                        float(total.detach()), values, step=step))
+            epoch += 1
+        if not means.sums:
+            break
         train_means = means.result()
         validation = evaluate(model, objective, validation_source, batch_size, device) \
             if validation_source is not None else None
+        monitored = (validation or train_means).get("total", math.nan)
+        if not math.isfinite(monitored):
+            raise TrainingError(f"step {step}: the monitored loss is not finite; the last round's checkpoint is kept")
+        improved = monitored < plateau["best"] * (1.0 - schedule.tolerance)
+        if improved or not math.isfinite(plateau["best"]):
+            plateau["best"], plateau["bad"] = min(monitored, plateau["best"]), 0
+        else:
+            plateau["bad"] += 1
+        if schedule.kind == "plateau" and stop is None and plateau["bad"] >= schedule.patience \
+                and step >= schedule.warmup_steps:
+            if plateau["reductions"] >= schedule.reductions:
+                stop = "plateau"
+            else:
+                plateau["reductions"] += 1
+                plateau["bad"] = 0
         seconds = time.perf_counter() - began
-        history.append({"epoch": epoch + 1, "train": train_means, "validation": validation, "seconds": seconds})
+        entry = {"epoch": epoch, "step": step,
+                 "lr": _learning_rate(schedule, lr, max(step - 1, 0), plateau["reductions"]),
+                 "train": train_means, "validation": validation, "monitored": monitored, "seconds": seconds}
+        history.append(entry)
+        if schedule.kind == "epochs" and epoch >= max_epochs:
+            stop = "epochs"
         if root is not None:
-            state = {"epoch": epoch + 1, "history": history, "hyper": hyper, "config": config.to_dict()}
-            _save_checkpoint(root, epoch + 1, model, optimizer, state, keep_last)
+            state = {"epoch": epoch, "step": step, "history": history, "hyper": hyper, "config": config.to_dict(),
+                     "plateau": plateau}
+            if stop is not None:
+                _finished(history, schedule, stop)
+            _save_checkpoint(root, len(history), model, optimizer, state, keep_last)
         if progress_callback is not None:
-            progress_callback(TrainingEvent("epoch", epoch, epochs, frames_done, frames_total,
+            progress_callback(TrainingEvent("epoch", max(epoch - 1, 0), max_epochs, frames_total, frames_total,
                                             train_means.get("total", float("nan")),
                                             {k: v for k, v in train_means.items() if k != "total"},
-                                            validation, seconds))
+                                            validation, seconds, step=step))
     model.eval()
+    return _finished(history, schedule, stop or ("epochs" if schedule.kind == "epochs" else "max_steps"))
+
+
+def _only_length_differs(made, wanted) -> bool:
+    """Two schedules that differ only in how long they run (a resumed run may be given more)."""
+    if not isinstance(made, dict) or not isinstance(wanted, dict):
+        return False
+    return {k: v for k, v in made.items() if k not in ("epochs", "max_steps")} == \
+        {k: v for k, v in wanted.items() if k not in ("epochs", "max_steps")}
+
+
+def _finished(history: list[dict], schedule: Schedule, stop: str | None = None) -> list[dict]:
+    """Mark the last round of `history` with why training stopped and whether it converged."""
+    if not history:
+        return history
+    last = history[-1]
+    if stop is not None:
+        last["stop"] = stop
+    stop = last.get("stop")
+    if stop == "plateau":
+        last["converged"] = True
+    else:
+        last["converged"] = plateau_reached([h["monitored"] for h in history if "monitored" in h],
+                                            schedule.patience, schedule.tolerance)
     return history
