@@ -1,4 +1,4 @@
-"""`soma info`: what is in a store or a BVH file."""
+"""`soma info`: what is in a store, a BVH file, or any other file or folder soma writes (formats/describe.py)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,9 @@ from soma_cli.errors import InputError
 
 def info(
     target: Optional[Path] = typer.Argument(
-        None, help="A soma store (.zarr) or a BVH file. Omitted: the last manifest line on stdin.",
+        None, help="A soma store (.zarr), a BVH file, or any file or folder soma writes (a model or export folder, a "
+                   "training checkpoint, an evaluation report, an annotation, suit, subject or cameras file, a TRC or "
+                   "C3D marker file, a manifest line). Omitted: the last manifest line on stdin.",
         show_default=False),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout instead of text."),
     positions: Optional[Path] = typer.Option(
@@ -23,16 +25,28 @@ def info(
     force: bool = typer.Option(False, "--force", help="Replace an existing --positions file."),
     verify: bool = typer.Option(
         False, "--verify",
-        help="Stores only: read every chunk and check it against the store's integrity record (present, "
+        help="Stores: read every chunk and check it against the store's integrity record (present, "
              "checksum); a missing or damaged chunk is an error naming it. Without it only the presence of "
-             "every recorded chunk is checked."),
+             "every recorded chunk is checked. Model folders: check the weights against the sha256 config.json "
+             "records."),
 ) -> None:
-    """Describe a store (kind, arrays with shape, dtype, chunks and size on disk, attributes, inputs) or a
-    BVH file (joints, parents, channel orders, frame count and rate)."""
+    """Describe what soma wrote: a store (kind, arrays with shape, dtype, chunks, unit and size on disk,
+    attributes, inputs), a BVH file (joints, parents, channel orders, frame count and rate), a model folder
+    (architecture, ablation, template digest, output basis, joints, loss weights, the training record: steps,
+    epochs, convergence, stop reason, frames, validation error, held-out markers, the last loss terms), a
+    training checkpoint, an export folder (format, layers, frames, files, units, up axis), an evaluation report
+    in JSON or CSV (models, shots and their coverage, the table of all shots: MPME, MedPME, P90, DRE > 25 mm
+    per method), an annotation, suit, subject, cameras or skin-weights file, a TRC or C3D marker file, or a
+    saved manifest line. Anything else is an error (exit 2)."""
+    from soma_cli.formats import describe
     from soma_cli.formats.manifest import input_path
     from soma_cli.formats.store import SCHEMAS, check_output_parent
 
-    target = input_path(target, tuple(SCHEMAS), "store")
+    target = input_path(target, (*SCHEMAS, "model", "export", "annotation"), "store")
+    if not target.exists() and not target.is_symlink():
+        if target.suffix.lower() != ".zarr":  # a store keeps its own "missing" line (open_store)
+            raise InputError(f"{target}: no such file or folder; give a store, a BVH file or another file or "
+                             "folder soma writes")
     if target.suffix.lower() == ".bvh":
         from soma_cli.formats import bvh
 
@@ -53,8 +67,20 @@ def info(
         return
     if positions is not None:
         raise InputError(f"{target}: --positions applies to BVH files only")
-    summary = describe_store(target, verify=verify)
-    _print(summary, as_json, _store_text)
+    is_store = target.suffix.lower() == ".zarr" or (target.is_dir() and (target / "zarr.json").exists())
+    if target.name == "zarr.json" and target.is_file():
+        target, is_store = target.parent, True
+    kind = None if is_store else describe.identify(target)
+    if kind is None:
+        if not is_store:
+            raise InputError(f"{target}: not a file or folder soma writes ({describe.hint(target)})")
+        summary = describe_store(target, verify=verify)
+        _print(summary, as_json, _store_text)
+        return
+    if verify and kind != "model":
+        raise InputError(f"{target}: --verify applies to stores and model folders only")
+    summary = describe.describe(target, kind, verify=verify)
+    _print(summary, as_json, describe.text)
 
 
 def describe_store(path: Path, verify: bool = False) -> dict:
@@ -70,12 +96,15 @@ def describe_store(path: Path, verify: bool = False) -> dict:
         raise InputError(f"{path}: array {name}: chunk {missing[0]} is missing{more}; the store is damaged: "
                          "rerun the command that made it")
     verified = verify_store(path) if verify else None
+    from soma_cli.formats.describe import array_unit
+
     arrays = {}
     for name, arr in sorted(store.group.arrays(), key=lambda kv: kv[0]):
         arrays[name] = {
             "shape": list(arr.shape),
             "dtype": str(arr.dtype),
             "chunks": list(arr.chunks),
+            "unit": array_unit(store.kind, name),
             "bytes_on_disk": size_on_disk(path / name),
         }
     attrs = {k: v for k, v in store.attrs.items() if k not in ("inputs", INTEGRITY_ATTR)}
@@ -96,11 +125,9 @@ def _print(summary: dict, as_json: bool, text) -> None:
 
 
 def _human(n: int) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if n < 1024 or unit == "GiB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    return str(n)
+    from soma_cli.formats.describe import human
+
+    return human(n)
 
 
 def _short(value, limit=100) -> str:
@@ -114,7 +141,9 @@ def _store_text(s: dict) -> str:
     for name, a in s["arrays"].items():
         shape = "x".join(map(str, a["shape"])) or "scalar"
         chunks = "x".join(map(str, a["chunks"]))
-        lines.append(f"  {name:<{width}}  {shape:>16} {a['dtype']:<8} chunks {chunks:<14} {_human(a['bytes_on_disk'])}")
+        unit = a.get("unit") or ""
+        lines.append(f"  {name:<{width}}  {shape:>16} {a['dtype']:<8} {unit:<4} chunks {chunks:<14} "
+                     f"{_human(a['bytes_on_disk'])}")
     lines.append("attributes:")
     for key, value in s["attrs"].items():
         lines.append(f"  {key}: {_short(value)}")
