@@ -51,6 +51,9 @@ def run(tiny_subject, tmp_path_factory):
          "--holdout-markers", "0.2", "-o", "mlp")
     soma("infer", "infer", "linear", "--bind", "c.zarr", "--motion", motion, "--bvh-units", "m", "-o", "p.zarr")
     soma("export", "export", "p.zarr", "-f", "obj", "--frames", "0:3", "-o", "export")
+    for fmt in ("ply", "pc2", "glb", "png"):
+        soma(f"export_{fmt}", "export", "p.zarr", "-f", fmt, "--frames", "0:1" if fmt == "png" else "0:3",
+             "--layer", "skin", "--layer", "muscle", "-o", f"export_{fmt}")
     soma("eval", "eval", "--model", "linear", "--compare", "mlp", "r.zarr", "--bind", "c.zarr",
          "--allow-training-shots", "--csv", "eval.csv", "-o", "eval.json")
     for fmt in ("trc", "c3d", "csv"):
@@ -63,7 +66,11 @@ def run(tiny_subject, tmp_path_factory):
              "trc": work / "markers.trc", "c3d": work / "markers.c3d", "csv": work / "markers.csv",
              "manifest": work / "train_linear.manifest.json", "suit": suit, "subject": tiny_subject,
              "cameras": tiny_subject / subject["cameras"], "truth": tiny_subject / subject["truth"],
-             "skin_weights": tiny_subject / subject["layers"]["skin_weights"], "bvh": motion}
+             "skin_weights": tiny_subject / subject["layers"]["skin_weights"], "bvh": motion,
+             "obj": work / "export" / "skin_000001.obj", "ply": work / "export_ply" / "muscle_000001.ply",
+             "pc2": work / "export_pc2" / "skin.pc2", "glb": work / "export_glb" / "motion.glb",
+             "png": next((work / "export_png").glob("*.png")), "layer": tiny_subject / subject["layers"]["skin"],
+             "video": sorted((tiny_subject / shot["videos"]).iterdir())[0]}
     return {"work": work, "env": env, "paths": paths, "manifests": manifests, "shot": shot}
 
 
@@ -83,7 +90,8 @@ EXPECTED_KIND = {"annotation": "annotation", "detections": "detections", "tracks
                  "checkpoint": "checkpoint", "predictions": "predictions", "export": "export",
                  "eval_json": "evaluation", "eval_csv": "evaluation", "trc": "trc", "c3d": "c3d", "csv": "csv",
                  "manifest": "manifest", "suit": "suit", "subject": "subject", "cameras": "cameras",
-                 "truth": "truth", "skin_weights": "skin-weights"}
+                 "truth": "truth", "skin_weights": "skin-weights", "obj": "obj", "ply": "ply", "pc2": "pc2",
+                 "glb": "glb", "png": "image", "layer": "obj", "video": "video"}
 
 
 def test_info_succeeds_on_every_output_of_the_run(run):
@@ -170,13 +178,31 @@ def test_info_export_folder(run):
     assert s["units"] == "m" and s["up"] == record["up"] == "y" and s["fps"] == record["fps"]
     assert text.splitlines()[0].startswith(f"{folder}: obj export, skin, 3 frames, {s['files']} files")
     assert "units: m" in text and "up: y" in text
-    # export.json itself describes its folder; a per-frame file points at the folder
+    # export.json itself describes its folder
     _, again = info(run, folder / "export.json")
     assert again["frames"] == 3 and Path(again["path"]) == folder
-    frame = sorted(folder.glob("skin_*.obj"))[0]
-    r = run_soma("info", frame, env=run["env"])
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and str(frame) in r.stderr
-    assert f"soma info {folder}" in r.stderr
+
+
+def test_info_exported_files_meshes_images_and_videos(run):
+    vertices = run["manifests"]["export"]["vertices"]["skin"]
+    faces = json.loads((run["paths"]["export"] / "export.json").read_text())["layers"]["skin"]["faces"]
+    text, obj = info(run, run["paths"]["obj"])
+    assert obj["vertices"] == obj["normals"] == vertices and obj["faces"] == faces
+    assert obj["units"] == "m" and obj["up"] == "y" and "frame 1" in obj["header"][0]
+    _, ply = info(run, run["paths"]["ply"])
+    assert ply["vertices"] == vertices and ply["faces"] == faces and ply["units"] == "m"
+    assert ply["properties"][:3] == ["x", "y", "z"] and "muscle, frame 1" in ply["header"][0]
+    text, pc2 = info(run, run["paths"]["pc2"])
+    assert pc2["points"] == vertices and pc2["samples"] == 3 and pc2["start_frame"] == 0
+    _, glb = info(run, run["paths"]["glb"])
+    assert glb["meshes"] >= 2 and glb["animations"] == 1
+    _, png = info(run, run["paths"]["png"])
+    assert png["width"] > 0 and png["height"] > 0 and png["channels"] == 3
+    _, layer = info(run, run["paths"]["layer"])
+    assert layer["vertices"] == run["manifests"]["bind"]["vertices"] and layer["faces"] == \
+        run["manifests"]["bind"]["faces"]
+    _, video = info(run, run["paths"]["video"])
+    assert video["frames"] == run["shot"]["frames"] and video["fps"] == 25.0 and video["width"] > 0
 
 
 def test_info_evaluation_reports_json_and_csv(run):
@@ -277,7 +303,10 @@ def test_info_refuses_what_soma_does_not_write_in_one_line(run, tmp_path):
     (tmp_path / "model").mkdir()
     (tmp_path / "model" / "config.json").write_text('{"format": "something-else"}\n')
     (tmp_path / "model" / "weights.safetensors").write_bytes(b"x")
-    for name in ("notes.txt", "other.json", "broken.json", "table.csv", "empty", "model", "missing"):
+    (tmp_path / "empty.obj").write_text("# no vertices\n")
+    (tmp_path / "fake.glb").write_bytes(b"not a glb")
+    for name in ("notes.txt", "other.json", "broken.json", "table.csv", "empty", "model", "missing", "empty.obj",
+                 "fake.glb"):
         path = tmp_path / name
         for args in ((path,), ("--json", path)):
             r = run_soma("info", *args, env=run["env"])
@@ -286,5 +315,8 @@ def test_info_refuses_what_soma_does_not_write_in_one_line(run, tmp_path):
             assert len(lines) == 1 and str(path) in lines[0] and "Traceback" not in r.stderr, (name, r.stderr)
     r = run_soma("info", tmp_path / "notes.txt", env=run["env"])
     assert "not a file or folder soma writes" in r.stderr
+    checkpoints = run["paths"]["mlp"] / "checkpoints"
+    r = run_soma("info", checkpoints, env=run["env"])
+    assert r.returncode == 2 and f"soma info {run['paths']['mlp']} describes it" in r.stderr, r.stderr
     r = run_soma("info", "--verify", run["paths"]["export"], env=run["env"])
     assert r.returncode == 2 and "--verify applies to stores and model folders" in r.stderr

@@ -24,8 +24,8 @@ from pathlib import Path
 from soma_cli.errors import InputError
 
 NOT_SOMA = ("expected a store (.zarr), a BVH file, a model or export folder, a training checkpoint, an evaluation "
-            "report (JSON or CSV), an annotation, suit, subject, cameras or skin-weights JSON file, a TRC or C3D "
-            "marker file, or a manifest line")
+            "report (JSON or CSV), an annotation, suit, subject, cameras or skin-weights JSON file, a TRC, C3D or CSV "
+            "marker file, an OBJ, PLY, PC2 or GLB mesh, an image or a video, or a manifest line")
 
 # ---------------------------------------------------------------------------------------------- units
 
@@ -117,6 +117,8 @@ def identify(path: Path) -> str | None:
 
         head = read_text_file(path, "a CSV file", "CSV text")[:4096]
         return "markers-csv" if head.startswith("# ") or head.startswith("frame,time_s,") else "evaluation"
+    if suffix in MEDIA_KINDS:
+        return MEDIA_KINDS[suffix]
     if suffix != ".json":
         return None
     data = _read_json(path, "a JSON file")
@@ -330,6 +332,153 @@ def _markers_csv(path: Path, verify: bool) -> dict:
                        "header": header, "bytes_on_disk": _size(path)})
 
 
+# ---------------------------------------------------------------------------------------------- meshes, images, videos
+
+MEDIA_KINDS = {".obj": "obj", ".ply": "ply", ".pc2": "pc2", ".glb": "glb", ".png": "image", ".jpg": "image",
+               ".jpeg": "image", ".mp4": "video", ".mkv": "video", ".avi": "video"}
+_HEADER_FACTS = re.compile(r"units: (\w+); up axis: (\w)")
+
+
+def _header_facts(comments: list[str]) -> dict:
+    """units and up axis from the header comment soma writes ("units: metres; up axis: y ...")."""
+    for line in comments:
+        match = _HEADER_FACTS.search(line)
+        if match:
+            return {"units": {"metres": "m"}.get(match.group(1), match.group(1)), "up": match.group(2)}
+    return {}
+
+
+def _obj(path: Path, verify: bool) -> dict:
+    counts = {"v": 0, "vn": 0, "vt": 0, "f": 0}
+    comments, parts, colours = [], [], False
+    try:
+        with open(path, encoding="utf-8", errors="replace") as stream:
+            for line in stream:
+                tag, _, rest = line.partition(" ")
+                if tag in counts:
+                    counts[tag] += 1
+                    if tag == "v" and counts["v"] == 1:
+                        colours = len(rest.split()) >= 6
+                elif tag == "#" and not any(counts.values()):
+                    comments.append(rest.strip())
+                elif tag == "o":
+                    parts.append(rest.strip())
+    except OSError as error:
+        raise InputError(f"{path}: cannot read: {error.strerror or error}") from None
+    if counts["v"] == 0:
+        raise InputError(f"{path}: not a file or folder soma writes (an OBJ file without vertices); give a mesh "
+                         "soma exported or a subject's layer")
+    return _drop_none({"kind": "obj", "path": str(path), "vertices": counts["v"], "faces": counts["f"],
+                       "normals": counts["vn"], "uvs": counts["vt"], "colors": colours, "parts": parts or None,
+                       **_header_facts(comments), "header": comments, "bytes_on_disk": _size(path)})
+
+
+def _ply(path: Path, verify: bool) -> dict:
+    with open(path, "rb") as stream:
+        head = stream.read(65536)
+    if not head.startswith(b"ply") or b"end_header" not in head:
+        raise InputError(f"{path}: not a PLY file (no ply ... end_header header)")
+    lines = head[: head.index(b"end_header")].decode("ascii", "replace").splitlines()
+    elements, comments, fmt, properties = {}, [], None, {}
+    current = None
+    for line in lines[1:]:
+        words = line.split()
+        if not words:
+            continue
+        if words[0] == "format" and len(words) > 1:
+            fmt = words[1]
+        elif words[0] == "comment":
+            comments.append(line[len("comment"):].strip())
+        elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
+            current = words[1]
+            elements[current] = int(words[2])
+            properties[current] = []
+        elif words[0] == "property" and current is not None:
+            properties[current].append(words[-1])
+    parts = [c.split(" ", 2)[2] for c in comments if c.startswith("part ") and len(c.split(" ", 2)) == 3]
+    return _drop_none({"kind": "ply", "path": str(path), "format": fmt, "vertices": elements.get("vertex"),
+                       "faces": elements.get("face"), "properties": properties.get("vertex"),
+                       "parts": parts or None, **_header_facts(comments), "header": comments,
+                       "bytes_on_disk": _size(path)})
+
+
+def _pc2(path: Path, verify: bool) -> dict:
+    import struct
+
+    from soma_cli.formats.pc2 import HEADER_BYTES, MAGIC
+
+    with open(path, "rb") as stream:
+        head = stream.read(HEADER_BYTES)
+    if len(head) < HEADER_BYTES or head[:12] != MAGIC:
+        raise InputError(f"{path}: not a PC2 point cache (no POINTCACHE2 header)")
+    _, version, points, start, rate, samples = struct.unpack("<12siiffi", head)
+    size = _size(path)
+    if size != HEADER_BYTES + 12 * points * samples:
+        raise InputError(f"{path}: PC2 header ({points} points, {samples} samples) does not match the file's "
+                         f"{size} bytes: the file is truncated or damaged; export it again")
+    return {"kind": "pc2", "path": str(path), "version": version, "points": points, "samples": samples,
+            "start_frame": start, "sample_rate": rate, "units": "m", "bytes_on_disk": size}
+
+
+def _glb(path: Path, verify: bool) -> dict:
+    import struct
+
+    with open(path, "rb") as stream:
+        head = stream.read(20)
+        if len(head) < 20 or head[:4] != b"glTF":
+            raise InputError(f"{path}: not a GLB file (no glTF binary header)")
+        version, _total, length, chunk = struct.unpack("<IIII", head[4:20])
+        if chunk != 0x4E4F534A or length > 256 << 20:
+            raise InputError(f"{path}: GLB without a JSON chunk first; export it again")
+        try:
+            document = json.loads(stream.read(length))
+        except (ValueError, UnicodeDecodeError):
+            raise InputError(f"{path}: the GLB's JSON chunk is not valid JSON; export it again") from None
+    document = _dict(document)
+    meshes = _list(document.get("meshes"))
+    return _drop_none({"kind": "glb", "path": str(path), "version": version,
+                       "generator": _dict(document.get("asset")).get("generator"),
+                       "nodes": len(_list(document.get("nodes"))), "meshes": len(meshes),
+                       "morph_targets": max((len(_list(_dict(p).get("targets"))) for m in meshes
+                                             for p in _list(_dict(m).get("primitives"))), default=0),
+                       "skins": len(_list(document.get("skins"))),
+                       "animations": len(_list(document.get("animations"))),
+                       "bytes_on_disk": _size(path)})
+
+
+def _image(path: Path, verify: bool) -> dict:
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise InputError(f"{path}: not an image OpenCV can read; give a PNG or JPEG file")
+    return {"kind": "image", "path": str(path), "width": int(image.shape[1]), "height": int(image.shape[0]),
+            "channels": int(image.shape[2]) if image.ndim == 3 else 1, "dtype": str(image.dtype),
+            "bytes_on_disk": _size(path)}
+
+
+def _video(path: Path, verify: bool) -> dict:
+    import cv2
+
+    capture = cv2.VideoCapture(str(path))
+    try:
+        if not capture.isOpened():
+            raise InputError(f"{path}: not a video OpenCV can read")
+        fps = float(capture.get(cv2.CAP_PROP_FPS))
+        return {"kind": "video", "path": str(path), "width": int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)),
+                "height": int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+                "frames": int(capture.get(cv2.CAP_PROP_FRAME_COUNT)), "fps": fps if math.isfinite(fps) else None,
+                "codec": _fourcc(capture.get(cv2.CAP_PROP_FOURCC)), "bytes_on_disk": _size(path)}
+    finally:
+        capture.release()
+
+
+def _fourcc(value) -> str | None:
+    code = int(value)
+    text = "".join(chr((code >> (8 * k)) & 0xFF) for k in range(4))
+    return text if code and text.isprintable() else None
+
+
 # ---------------------------------------------------------------------------------------------- reports
 
 TABLE_COLUMNS = ("frames", "observations", "mpme_mm", "medpme_mm", "p90_mm", "dre25_mm")
@@ -484,7 +633,8 @@ def _model_config_file(path: Path, verify: bool) -> dict:
 _DESCRIBERS = {"model": _model, "model-config": _model_config_file, "checkpoint": _checkpoint, "export": _export,
                "evaluation": _evaluation, "annotation": _annotation, "suit": _suit, "subject": _subject,
                "cameras": _cameras, "skin-weights": _skin_weights, "manifest": _manifest, "trc": _markers_file,
-               "c3d": _markers_file, "markers-csv": _markers_csv}
+               "c3d": _markers_file, "markers-csv": _markers_csv, "obj": _obj, "ply": _ply,
+               "pc2": _pc2, "glb": _glb, "image": _image, "video": _video}
 
 
 def hint(path: Path) -> str:
@@ -716,7 +866,47 @@ def _markers_text(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _mesh_text(s: dict) -> str:
+    counts = [f"{s['vertices']} vertices" if s.get("vertices") is not None else None,
+              f"{s['faces']} faces" if s.get("faces") is not None else None]
+    lines = [f"{s['path']}: {s['kind'].upper()} mesh, " + ", ".join(c for c in counts if c)
+             + (f", {human(s['bytes_on_disk'])}" if "bytes_on_disk" in s else "")]
+    lines += _pairs(s, ["format", "normals", "uvs", "colors", "units", "up"], "")
+    if s.get("properties"):
+        lines.append("vertex properties: " + " ".join(s["properties"]))
+    if s.get("parts"):
+        lines.append(f"parts: {len(s['parts'])} ({', '.join(s['parts'])})")
+    lines += [f"header: {line}" for line in s.get("header", [])]
+    return "\n".join(lines)
+
+
+def _pc2_text(s: dict) -> str:
+    return (f"{s['path']}: PC2 point cache, {s['points']} points, {s['samples']} samples from frame "
+            f"{s['start_frame']:.6g} every {s['sample_rate']:.6g} frames, units {s['units']}, "
+            f"{human(s['bytes_on_disk'])}")
+
+
+def _glb_text(s: dict) -> str:
+    lines = [f"{s['path']}: GLB (glTF {s['version']}), {s['nodes']} nodes, {s['meshes']} meshes, {s['skins']} skins, "
+             f"{s['morph_targets']} morph targets, {s['animations']} animations, {human(s['bytes_on_disk'])}"]
+    lines += _pairs(s, ["generator"], "")
+    return "\n".join(lines)
+
+
+def _image_text(s: dict) -> str:
+    return (f"{s['path']}: image, {s['width']}x{s['height']} px, {s['channels']} channel(s) of {s['dtype']}, "
+            f"{human(s['bytes_on_disk'])}")
+
+
+def _video_text(s: dict) -> str:
+    rate = f" at {s['fps']:.4g} Hz" if s.get("fps") else ""
+    return (f"{s['path']}: video, {s['width']}x{s['height']} px, {s['frames']} frames{rate}"
+            + (f", codec {s['codec']}" if s.get("codec") else "") + f", {human(s['bytes_on_disk'])}")
+
+
 _TEXT = {"model": _model_text, "checkpoint": _checkpoint_text, "export": _export_text,
          "evaluation": _evaluation_text, "annotation": _annotation_text, "suit": _suit_text,
          "subject": _subject_text, "cameras": _cameras_text, "skin-weights": _skin_weights_text,
-         "manifest": _manifest_text, "trc": _markers_text, "c3d": _markers_text, "csv": _markers_text}
+         "manifest": _manifest_text, "trc": _markers_text, "c3d": _markers_text, "csv": _markers_text,
+         "obj": _mesh_text, "ply": _mesh_text, "pc2": _pc2_text, "glb": _glb_text, "image": _image_text,
+         "video": _video_text}
