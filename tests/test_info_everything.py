@@ -276,6 +276,12 @@ def test_info_marker_files_and_manifest_lines(run):
         assert f"{s['markers']} markers, {s['frames']} frames" in text
     text, m = info(run, run["paths"]["manifest"])
     assert m["of"] == "model" and m["result"] == "linear" and m["fields"]["architecture"] == "linear"
+    # the manifest line on stdin: the result it names
+    for name, kind in (("train_linear", "model"), ("export", "export"), ("annotate", "annotation"),
+                       ("eval", "evaluation")):
+        line = json.dumps(run["manifests"][name]) + "\n"
+        r = run_soma("info", "--json", input=line, cwd=run["work"], env=run["env"])
+        assert r.returncode == 0 and json.loads(r.stdout)["kind"] == kind, (name, r.stderr)
 
 
 def test_info_store_arrays_carry_their_units(run):

@@ -42,7 +42,10 @@ def info(
     from soma_cli.formats.manifest import input_path
     from soma_cli.formats.store import SCHEMAS, check_output_parent
 
-    target = input_path(target, (*SCHEMAS, "model", "export", "annotation"), "store")
+    target = input_path(target, (*SCHEMAS, "model", "export", "annotation", "evaluation"), "store")
+    if str(target) == "-":
+        raise InputError("-: the evaluation report was printed, not written to a file; rerun soma eval with "
+                         "-o REPORT.json and give soma info that file")
     if not target.exists() and not target.is_symlink():
         if target.suffix.lower() != ".zarr":  # a store keeps its own "missing" line (open_store)
             raise InputError(f"{target}: no such file or folder; give a store, a BVH file or another file or "

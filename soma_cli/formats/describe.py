@@ -96,7 +96,7 @@ EVAL_KEYS = ("shot", "method", "mpme_mm")
 def identify(path: Path) -> str | None:
     """The kind of soma output at `path` ("model", "checkpoint", "export", "evaluation", ...), None if none."""
     if path.is_dir():
-        if (path / "config.json").is_file() and (path / "weights.safetensors").exists():
+        if (path / "config.json").is_file():  # the weights are checked by _model (missing: incomplete folder)
             return "model"
         if (path / "state.json").is_file() and (path / "weights.safetensors").exists():
             return "checkpoint"
@@ -142,7 +142,7 @@ def identify(path: Path) -> str | None:
     return None
 
 
-def describe(path: Path, kind: str, verify: bool = False) -> dict:  # noqa: D401
+def describe(path: Path, kind: str, verify: bool = False) -> dict:
     """The summary of `path`, a soma output of `kind` (from `identify`)."""
     if kind in ("model", "checkpoint", "export", "subject") and path.is_file():
         path = path.parent  # config.json, state.json, export.json, subject.json: the folder they describe
@@ -804,7 +804,8 @@ def _evaluation_text(s: dict) -> str:
                  f"{'DRE>25':>8} {'obs':>9}")
     for r in s["all"]:
         nums = " ".join(f"{_fmt(r.get(c)):>8}" for c in ("mpme_mm", "medpme_mm", "p90_mm", "dre25_mm"))
-        lines.append(f"  {r['method']!s:<{width}}  {r['landmarks']!s:<{lwidth}}  {nums} {_fmt(r.get('observations')):>9}")
+        lines.append(f"  {r['method']!s:<{width}}  {r['landmarks']!s:<{lwidth}}  {nums} "
+                     f"{_fmt(r.get('observations')):>9}")
     lines += _pairs(s, ["canonical", "truth_regions", "by_muscle"], "")
     return "\n".join(lines)
 
