@@ -23,6 +23,7 @@ from soma_cli.runtime.memory import limit_malloc_arenas
 COMMANDS: list[tuple[str, str, str]] = [
     ("synth", "synth", "synth"),
     ("info", "info", "info"),
+    ("calibrate", "calibrate", "calibrate"),
     ("detect", "detect", "detect"),
     ("triangulate", "triangulate", "triangulate"),
     ("filter", "filter", "filter"),

@@ -89,7 +89,9 @@ def detect(
     argument holding such files (videos/) takes every video file and image folder in it. Camera names
     are matched to the calibration's: exactly, else ignoring case, separators and leading zeros of
     numbers (cam1, CAM-01 and cam_01 are the same camera; a name that matches two calibration cameras
-    is an error). The calibration is `--cameras FILE`, else the first cameras.json or
+    is an error), else, for calibrations whose camera names are bare numbers (caliscope's
+    [cameras.0], [cameras.1], ...), by the number in the input's name (caliscope's cam_0.mp4 is camera
+    0). The calibration is `--cameras FILE`, else the first cameras.json or
     calibration.toml found in the inputs' folder, then in the folders above it, nearest first, up to
     three levels (so subject/shots/walk/videos/ finds subject/cameras.json), cameras.json first in
     each folder. It is embedded in the store (cameras in the store's order), so `soma
@@ -269,17 +271,24 @@ def camera_key(name: str) -> tuple:
 
 def match_cameras(names: list[str], rig, source) -> list[int]:
     """The calibration index of each camera name: an exact match, else the one calibration camera with
-    the same camera_key. Raises InputError for a name with no match or with several."""
+    the same camera_key, else the one calibration camera named by a bare number that is the name's only
+    number (caliscope: video cam_0.mp4, camera [cameras.0] named "0"). Raises InputError for a name with
+    no match or with several."""
     exact = {camera.name: index for index, camera in enumerate(rig.cameras)}
     loose: dict[tuple, list[int]] = {}
+    numbered: dict[tuple, list[int]] = {}  # cameras named by numbers only ("0", "1"): their numbers
     for index, camera in enumerate(rig.cameras):
-        loose.setdefault(camera_key(camera.name), []).append(index)
+        key = camera_key(camera.name)
+        loose.setdefault(key, []).append(index)
+        if key and all(isinstance(part, int) for part in key):
+            numbered.setdefault(key, []).append(index)
     indices = []
     for name in names:
         if name in exact:
             indices.append(exact[name])
             continue
-        candidates = loose.get(camera_key(name), [])
+        key = camera_key(name)
+        candidates = loose.get(key, []) or numbered.get(tuple(part for part in key if isinstance(part, int)), [])
         if len(candidates) == 1:
             indices.append(candidates[0])
         elif candidates:

@@ -7,7 +7,7 @@
   3. anything else is read as TOML: the calibration.toml of aniposelib, Pose2Sim or caliscope.
 Every problem is an InputError with one line "FILE: camera NAME: what is wrong" (or "FILE: ..." when it
 is not about one camera). `save_cameras` writes soma's JSON; loading what it wrote gives back an equal
-rig, every number bit for bit.
+rig, every number bit for bit. `save_cameras_as` also writes the TOML of aniposelib, Pose2Sim and caliscope.
 """
 
 from __future__ import annotations
@@ -153,6 +153,100 @@ def save_cameras(path: str | Path, rig: CameraRig) -> None:
     path = Path(path)
     text = _json_text(cameras_to_json_dict(rig)) + "\n"
     write_text_atomic(path, text)
+
+
+WRITE_FORMATS = ("soma", "aniposelib", "caliscope", "pose2sim")
+
+
+def save_cameras_as(path: str | Path, rig: CameraRig, format: str = "soma", *, errors: list[float] | None = None) -> None:
+    """Write `rig` in one of WRITE_FORMATS (atomically).
+
+    soma: soma cameras JSON (`save_cameras`). aniposelib: [cam_0], [cam_1], ... tables in rig order with
+    name, size, matrix, distortions, rotation (Rodrigues vector) and translation, and a [metadata] table.
+    pose2sim: the same tables keyed by the camera names (Pose2Sim's own files have [cam_01] ... keyed by
+    name), with fisheye = false. caliscope: camera_array.toml, [cameras.N] tables (N: the number in the
+    camera's name when every name has exactly one, all different, else its position) with port = N,
+    rotation as a 3x3 matrix, error, ignore = false (caliscope's cameras have no names: read back they
+    are called N). errors: per camera the reprojection RMS in pixels (written by the TOML formats as
+    caliscope's error / aniposelib's metadata error; optional). Numbers are written as Python's repr of
+    the float64 (shortest round-trip), so K, distortions and translations read back bit for bit; a
+    Rodrigues rotation reads back within ~1e-15.
+    """
+    if format not in WRITE_FORMATS:
+        raise ValueError(f"format must be one of {WRITE_FORMATS}, got {format!r}")
+    if format == "soma":
+        save_cameras(path, rig)
+        return
+    write_text_atomic(Path(path), calibration_toml_text(rig, format, errors=errors))
+
+
+def calibration_toml_text(rig: CameraRig, format: str, *, errors: list[float] | None = None) -> str:
+    """The calibration TOML of `rig` for format "aniposelib", "pose2sim" or "caliscope" (see `save_cameras_as`)."""
+    from soma_cli.body.rotations import matrix_to_axis_angle
+
+    if errors is not None and len(errors) != len(rig):
+        raise ValueError(f"errors must have one value per camera ({len(rig)}), got {len(errors)}")
+    blocks = []
+    if format == "caliscope":
+        ports = _caliscope_ports(rig.names)
+        for camera, port, index in zip(rig.cameras, ports, range(len(rig))):
+            lines = [f"[cameras.{port}]", f"port = {port}", f"size = {_toml_list([camera.width, camera.height])}",
+                     "rotation_count = 0"]
+            if errors is not None:
+                lines.append(f"error = {_toml_float(errors[index])}")
+            lines += [f"matrix = {_toml_list(camera.K)}", f"distortions = {_toml_list(camera.dist)}",
+                      "ignore = false", f"translation = {_toml_list(camera.t)}", f"rotation = {_toml_list(camera.R)}"]
+            if camera.fps is not None:
+                lines.append(f"fps = {_toml_float(camera.fps)}")
+            blocks.append("\n".join(lines))
+    elif format in ("aniposelib", "pose2sim"):
+        for index, camera in enumerate(rig.cameras):
+            key = f"cam_{index}" if format == "aniposelib" else camera.name
+            lines = [f"[{_toml_key(key)}]", f"name = {json.dumps(camera.name)}",
+                     f"size = {_toml_list([camera.width, camera.height])}",
+                     f"matrix = {_toml_list(camera.K)}", f"distortions = {_toml_list(camera.dist)}",
+                     f"rotation = {_toml_list(matrix_to_axis_angle(camera.R))}",
+                     f"translation = {_toml_list(camera.t)}"]
+            if format == "pose2sim":
+                lines.append("fisheye = false")
+            if camera.fps is not None:
+                lines.append(f"fps = {_toml_float(camera.fps)}")
+            blocks.append("\n".join(lines))
+        error = 0.0 if not errors else float(np.sqrt(np.mean(np.square(errors))))
+        blocks.append(f"[metadata]\nadjusted = false\nerror = {_toml_float(error)}")
+    else:
+        raise ValueError(f"no TOML layout for format {format!r}")
+    return "\n\n".join(blocks) + "\n"
+
+
+def _caliscope_ports(names: list[str]) -> list[int]:
+    numbers = [re.findall(r"\d+", name) for name in names]
+    if all(len(found) == 1 for found in numbers):
+        ports = [int(found[0]) for found in numbers]
+        if len(set(ports)) == len(ports):
+            return ports
+    return list(range(len(names)))
+
+
+def _toml_key(key: str) -> str:
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key)
+
+
+def _toml_float(value) -> str:
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"cannot write {value} in a calibration file")
+    return repr(value)
+
+
+def _toml_list(value) -> str:
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_list(item) for item in value) + "]"
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        return str(int(value))
+    return _toml_float(value)
 
 
 def cameras_to_json_dict(rig: CameraRig) -> dict:

@@ -1,0 +1,268 @@
+"""`soma calibrate`: camera intrinsics and extrinsics from videos or image folders of a calibration board."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from soma_cli.errors import InputError
+from soma_cli.runtime import log
+
+DEFAULT_OUTPUTS = {"soma": "cameras.json", "aniposelib": "calibration.toml", "pose2sim": "calibration.toml",
+                   "caliscope": "camera_array.toml"}
+
+
+def calibrate(
+    inputs: List[Path] = typer.Argument(
+        ..., metavar="INPUT", show_default=False,
+        help="One video file or image folder per camera (the camera is the file or folder name without its "
+             "extension), or a single folder holding one per camera. Several cameras are calibrated "
+             "together (extrinsics too): their frames must be synchronised (frame t of every input filmed "
+             "at the same instant)."),
+    out: Optional[Path] = typer.Option(
+        None, "--out", "-o", show_default=False,
+        help="Output calibration file. Default: beside the inputs, cameras.json (--format soma), "
+             "calibration.toml (aniposelib, pose2sim) or camera_array.toml (caliscope)."),
+    force: bool = typer.Option(False, "--force", help="Replace the output if it exists."),
+    output_format: str = typer.Option(
+        "soma", "--format", "-f", metavar="soma|aniposelib|caliscope|pose2sim",
+        help="Output format: soma cameras JSON, or the calibration TOML of aniposelib, caliscope "
+             "(camera_array.toml) or Pose2Sim."),
+    board_kind: str = typer.Option("charuco", "--board", metavar="charuco|checkerboard",
+                                   help="The board: a ChArUco board or a plain checkerboard."),
+    squares: str = typer.Option(
+        ..., "--squares", metavar="WxH", show_default=False,
+        help="Squares of the board along its width and height (a checkerboard of W x H squares has "
+             "(W-1) x (H-1) inner corners: Pose2Sim's 4x7-corner board is --squares 5x8)."),
+    square_size: float = typer.Option(..., "--square-size", metavar="M", show_default=False,
+                                      help="Side of one square, metres (sets the calibration's scale)."),
+    marker_size: Optional[float] = typer.Option(None, "--marker-size", metavar="M", show_default=False,
+                                                help="Side of a ChArUco board's markers, metres."),
+    dictionary: str = typer.Option("DICT_4X4_1000", "--dictionary", metavar="NAME",
+                                   help="ArUco dictionary of a ChArUco board (an OpenCV predefined name)."),
+    inverted: bool = typer.Option(False, "--inverted", help="The board is printed white on black."),
+    legacy_pattern: bool = typer.Option(
+        False, "--legacy-pattern",
+        help="A ChArUco board with an even number of rows made by OpenCV before 4.6 or calib.io."),
+    distortion: int = typer.Option(5, "--distortion", metavar="4|5|8",
+                                   help="Distortion coefficients: 4 (k1 k2 p1 p2), 5 (+ k3) or 8 (rational)."),
+    max_views: int = typer.Option(40, "--max-views", metavar="N", min=3,
+                                  help="Views per camera used for its intrinsics, chosen to cover the image."),
+    every: int = typer.Option(1, "--every", metavar="N", min=1, help="Use every N-th frame of the inputs."),
+    intrinsics: Optional[Path] = typer.Option(
+        None, "--intrinsics", metavar="FILE", show_default=False,
+        help="Start from these cameras' intrinsics (any format soma reads; cameras matched by name as in "
+             "soma detect) instead of calibrating them from the inputs."),
+    fix_intrinsics: bool = typer.Option(False, "--fix-intrinsics",
+                                        help="Keep the --intrinsics fixed: only the poses are adjusted."),
+    intrinsics_only: bool = typer.Option(
+        False, "--intrinsics-only",
+        help="Calibrate each camera's intrinsics alone (inputs need not be synchronised); every camera is "
+             "placed at the origin."),
+    origin_frame: Optional[int] = typer.Option(
+        None, "--origin-frame", metavar="N", show_default=False,
+        help="The frame whose board defines the world: origin at its first inner corner, x along its rows, z "
+             "out of its printed face. Default: the frame in which the most cameras see the board."),
+    fps: Optional[float] = typer.Option(None, "--fps", metavar="HZ", show_default=False,
+                                        help="Frame rate recorded in the calibration (default: the videos')."),
+) -> None:
+    """Calibrate cameras from views of a ChArUco board or a checkerboard.
+
+    Intrinsics. The board's inner corners are found in every frame (OpenCV's CharucoDetector, or
+    findChessboardCorners and cornerSubPix for a checkerboard, which must be seen whole). Of each
+    camera's views with at least 6 corners off one line, at most --max-views are chosen to cover the
+    image (greedily, on an 8 x 8 grid of cells, the view adding most to the least covered cells), and
+    OpenCV's calibrateCamera fits K and --distortion coefficients; views whose error is over 3 times
+    the median are dropped and the camera calibrated again.
+
+    Extrinsics (several inputs). The board's pose in each view (solvePnP) chains the cameras along
+    the pairs that see it in the most frames; a bundle adjustment then refines all camera poses, their
+    intrinsics (unless --fix-intrinsics) and every frame's board pose, minimising the reprojection
+    error of all corners (Huber loss at 1 px; Levenberg-Marquardt on the sparse analytic Jacobian).
+    The world is the board at --origin-frame: origin at its first inner corner, x along its rows, z
+    out of its printed face (z up for a board lying face up on the floor), metres; a checkerboard's
+    corner order is ambiguous between cameras, so extrinsics need a ChArUco board.
+
+    A table on stderr gives per camera the views used, the reprojection RMS (pixels) and the
+    intrinsics; the manifest line (kind "cameras") gives the file, the format, the overall RMS and per
+    camera its views and RMS. Errors (exit 2, one line): a board never found by a camera (check
+    --board, --squares, --dictionary, --inverted), too few views, too few frames a camera shares with
+    the others, views all at one angle (degenerate poses).
+    """
+    import numpy as np
+
+    from soma_cli.capture import calibration as core
+    from soma_cli.capture.camera_model import Camera, CameraRig
+    from soma_cli.commands.detect import _camera_inputs, match_cameras
+    from soma_cli.formats.cameras import WRITE_FORMATS, load_cameras, save_cameras_as
+    from soma_cli.formats.manifest import emit
+    from soma_cli.formats.video import open_video
+
+    if output_format not in WRITE_FORMATS:
+        raise InputError(f"--format must be one of {', '.join(WRITE_FORMATS)}, got {output_format!r}")
+    if distortion not in core.DISTORTION_MODELS:
+        raise InputError(f"--distortion must be 4, 5 or 8, got {distortion}")
+    if fix_intrinsics and intrinsics is None:
+        raise InputError("--fix-intrinsics needs --intrinsics FILE (the intrinsics to keep)")
+    board = _board(board_kind, squares, square_size, marker_size, dictionary, inverted, legacy_pattern)
+    camera_inputs = _camera_inputs(list(inputs), openpose=False)
+    names = [name for name, _path in camera_inputs]
+    together = len(camera_inputs) > 1 and not intrinsics_only
+    if together and board.kind == "checkerboard":
+        raise InputError("extrinsics need a ChArUco board: a checkerboard's corners are ordered ambiguously "
+                         "between cameras; calibrate with --board charuco, or each camera alone with --intrinsics-only")
+    if fps is not None and not fps > 0:
+        raise InputError(f"--fps must be a positive number, got {fps}")
+    out = out or (camera_inputs[0][1].parent / DEFAULT_OUTPUTS[output_format])
+    if out.exists() and not force:
+        raise InputError(f"{out}: already exists; pass --force to replace it")
+    if out.parent and not out.parent.exists():
+        raise InputError(f"{out.parent}: no such folder for the output")
+
+    given = None
+    if intrinsics is not None:
+        rig = load_cameras(intrinsics)
+        given = [rig[i] for i in match_cameras(names, rig, intrinsics)]
+
+    sources = [open_video(path, fps=fps) for _name, path in camera_inputs]
+    for name, source, camera in zip(names, sources, given or [None] * len(names)):
+        if camera is not None and (camera.width, camera.height) != (source.width, source.height):
+            raise InputError(f"{intrinsics}: camera {camera.name}: image size {camera.width}x{camera.height}, "
+                             f"but {source.path} is {source.width}x{source.height}")
+    counts = [len(range(0, source.frame_count, every)) for source in sources]
+    if together and len(set(source.frame_count for source in sources)) > 1:
+        log.warn("the inputs have different frame counts (" + ", ".join(
+            f"{name} {source.frame_count}" for name, source in zip(names, sources))
+                 + "); frames are matched by index from the first")
+    n_frames = max(counts)
+    observations = np.full((len(sources), n_frames, board.n_corners, 2), np.nan)
+    try:
+        detector = core.BoardDetector(board)
+    except ValueError as error:
+        raise InputError(f"the board cannot be built: {error}") from None
+    with log.progress("finding the board", total=sum(counts), unit="frames") as advance:
+        for c, source in enumerate(sources):
+            for index, image in source:
+                if index % every == 0 and index // every < n_frames:
+                    observations[c, index // every] = detector.detect(image)
+                    advance()
+    sizes = [(source.width, source.height) for source in sources]
+    for c, name in enumerate(names):
+        found = int(np.count_nonzero(np.isfinite(observations[c, :, :, 0]).any(axis=1)))
+        log.detail(f"camera {name}: the board found in {found} of {counts[c]} frames")
+
+    try:
+        cameras, rows, rms = _solve(core, board, observations, names, sizes, given, distortion, max_views,
+                                    fix_intrinsics, together, origin_frame, every)
+    except core.CalibrationError as error:
+        raise InputError(str(error)) from None
+    frame_rates = [fps if fps is not None else source.fps for source in sources]
+    built = [Camera(name=name, width=size[0], height=size[1], K=K, dist=dist, R=R, t=t,
+                    fps=None if rate is None else float(rate))
+             for name, size, (K, dist, R, t), rate in zip(names, sizes, cameras, frame_rates)]
+    rig = CameraRig(tuple(built), up="z" if together else None, source=str(out))
+    save_cameras_as(out, rig, output_format, errors=[row["rms_px"] for row in rows])
+    _print_table(rig, rows)
+    log.info(f"{out}: {len(rig)} camera(s), reprojection RMS {rms:.3f} px ({output_format})")
+    emit("cameras", out, format=output_format, cameras=len(rig), rms_px=round(rms, 4),
+         extrinsics=together, per_camera=[{"name": camera.name, **row} for camera, row in zip(rig, rows)])
+
+
+def _board(kind, squares, square_size, marker_size, dictionary, inverted, legacy):
+    from soma_cli.capture.calibration import BOARD_KINDS, Board, board_problem
+    from soma_cli.capture.detection import predefined_dictionary_names
+
+    if kind not in BOARD_KINDS:
+        raise InputError(f"--board must be one of {', '.join(BOARD_KINDS)}, got {kind!r}")
+    match = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", squares)
+    if not match:
+        raise InputError(f"--squares must be WxH (squares along the board's width and height, e.g. 5x7), got {squares!r}")
+    if kind == "charuco":
+        names = predefined_dictionary_names()
+        upper = {name.upper(): name for name in names}
+        if dictionary.upper() not in upper:
+            raise InputError(f"--dictionary {dictionary!r} is not an OpenCV dictionary name "
+                             f"({', '.join(names[:6])} ...)")
+        dictionary = upper[dictionary.upper()]
+    board = Board(kind=kind, squares=(int(match.group(1)), int(match.group(2))), square_size=float(square_size),
+                  marker_size=None if marker_size is None else float(marker_size), dictionary=dictionary,
+                  inverted=inverted, legacy=legacy)
+    problem = board_problem(board)
+    if problem is not None:
+        raise InputError(f"--board: {problem}")
+    if kind == "charuco":
+        import cv2
+
+        size = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)).bytesList.shape[0]
+        needed = board.squares[0] * board.squares[1] // 2
+        if needed > size:
+            raise InputError(f"--dictionary {dictionary} has {size} markers; a {squares} ChArUco board needs {needed}")
+    return board
+
+
+def _solve(core, board, observations, names, sizes, given, distortion, max_views, fix_intrinsics, together,
+           origin_frame, every):
+    """-> ([(K, dist, R, t) per camera], [table row per camera], overall RMS px)."""
+    import numpy as np
+
+    n_cameras = len(names)
+    if not together:
+        cameras, rows, squares, counts = [], [], 0.0, 0
+        for c in range(n_cameras):
+            if given is not None and fix_intrinsics:
+                raise core.CalibrationError("--fix-intrinsics with one camera or --intrinsics-only leaves nothing "
+                                            "to calibrate")
+            result = core.calibrate_intrinsics(board, observations[c], sizes[c], distortion=distortion,
+                                               max_views=max_views, camera=names[c])
+            cameras.append((result.K, result.dist, np.eye(3), np.zeros(3)))
+            corners = int(np.isfinite(observations[c, result.views, :, 0]).sum())
+            rows.append({"views": int(result.views.size), "rms_px": round(result.rms, 4)})
+            squares += result.rms ** 2 * corners
+            counts += corners
+        return cameras, rows, float(np.sqrt(squares / counts))
+
+    if given is not None:
+        K = np.stack([camera.K for camera in given])
+        size = max(camera.dist.size for camera in given)
+        dist = np.stack([np.pad(camera.dist, (0, size - camera.dist.size)) for camera in given])
+    else:
+        results = [core.calibrate_intrinsics(board, observations[c], sizes[c], distortion=distortion,
+                                             max_views=max_views, camera=names[c]) for c in range(n_cameras)]
+        K = np.stack([result.K for result in results])
+        dist = np.stack([result.dist for result in results])
+    board_R, board_t, _rms = core.board_poses(board, observations, K, dist)
+    R, t, frame_R, frame_t = core.initial_rig(board_R, board_t, names)
+    with log.progress("bundle adjustment", total=None):
+        result = core.bundle_adjust(board, observations, K, dist, R, t, frame_R, frame_t,
+                                    fix_intrinsics=fix_intrinsics)
+    log.detail(f"bundle adjustment: {result.iterations} iterations, RMS {result.rms:.3f} px")
+    seen = np.isfinite(observations).all(axis=-1).any(axis=-1)           # (C, F)
+    posed = np.isfinite(result.frame_t).all(axis=1)
+    if origin_frame is None:
+        cameras_per_frame = np.where(posed, seen.sum(axis=0), -1)
+        frame = int(np.argmax(cameras_per_frame))
+    else:
+        if origin_frame < 0 or origin_frame % every:
+            raise InputError(f"--origin-frame {origin_frame}: must be a frame used (0, {every}, {2 * every}, ...)")
+        frame = origin_frame // every
+        if frame >= len(posed) or not posed[frame]:
+            raise InputError(f"--origin-frame {origin_frame}: the board is not found in a usable view at that "
+                             "frame; choose a frame where the cameras see it")
+    R, t = core.board_world(result.R, result.t, result.frame_R, result.frame_t, frame, board.object_points()[0])
+    log.detail(f"world: the board at frame {frame * every} (seen by {int(seen[:, frame].sum())} cameras)")
+    cameras = [(result.K[c], result.dist[c], R[c], t[c]) for c in range(n_cameras)]
+    rows = [{"views": int(result.camera_views[c]), "rms_px": round(float(result.camera_rms[c]), 4)}
+            for c in range(n_cameras)]
+    return cameras, rows, result.rms
+
+
+def _print_table(rig, rows) -> None:
+    width = max(6, *(len(camera.name) for camera in rig))
+    log.info(f"{'camera':<{width}}  {'size':>10}  {'views':>5}  {'RMS px':>7}  {'fx':>9}  {'fy':>9}  {'cx':>8}  {'cy':>8}")
+    for camera, row in zip(rig, rows):
+        K = camera.K
+        log.info(f"{camera.name:<{width}}  {f'{camera.width}x{camera.height}':>10}  {row['views']:>5}  "
+                 f"{row['rms_px']:>7.3f}  {K[0, 0]:>9.2f}  {K[1, 1]:>9.2f}  {K[0, 2]:>8.2f}  {K[1, 2]:>8.2f}")
