@@ -166,6 +166,31 @@ def test_info_model_folder_of_an_older_soma_is_described_from_what_it_has(run, t
     assert r.returncode == 2 and "records no sha256" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
+def test_info_reads_records_with_fields_of_the_wrong_type_without_failing(run, tmp_path):
+    """Fields of an unexpected type (a hand-edited or foreign file) are left out or shown as they are: the
+    summary never ends in an internal error (exit 1)."""
+    odd = [None, "text", 3, [1, "a"], {"x": 1}]
+    config = json.loads((run["paths"]["mlp"] / "config.json").read_text())
+    record = json.loads((run["paths"]["export"] / "export.json").read_text())
+    report = json.loads(run["paths"]["eval_json"].read_text())
+    for k, value in enumerate(odd):
+        model = tmp_path / f"model{k}"
+        model.mkdir()
+        (model / "weights.safetensors").write_bytes(b"weights")
+        training = {key: value for key in config["training"]}
+        (model / "config.json").write_text(json.dumps({**{key: value for key in config}, "format": "soma-model",
+                                                       "training": training}))
+        export = tmp_path / f"export{k}"
+        export.mkdir()
+        (export / "export.json").write_text(json.dumps({key: value for key in record}))
+        (tmp_path / f"eval{k}.json").write_text(json.dumps(
+            {**{key: value for key in report}, "rows": [{key: value for key in report["rows"][0]}]}))
+        for path in (model, export, tmp_path / f"eval{k}.json"):
+            for args in ((path,), ("--json", path)):
+                r = run_soma("info", *args, env=run["env"])
+                assert r.returncode in (0, 2) and "internal error" not in r.stderr, (path, value, r.stderr)
+
+
 def test_info_export_folder(run):
     folder = run["paths"]["export"]
     record = json.loads((folder / "export.json").read_text())

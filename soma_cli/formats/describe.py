@@ -186,7 +186,7 @@ def _model_config(config: dict) -> dict:
         "widths": config.get("widths"),
         "dropout": config.get("dropout"),
         "linear_path": config.get("linear_path"),
-        "loss_weights": config.get("loss_weights"),
+        "loss_weights": _dict(config.get("loss_weights")) or None,
     }
     if config.get("format_version") != MODEL_FORMAT_VERSION:
         out["note"] = (f"model format version {config.get('format_version')!r}; this soma reads "
@@ -212,12 +212,12 @@ def _training(t: dict) -> dict:
         "landmarks": t.get("landmarks"),
         "device": t.get("device"), "seed": t.get("seed"), "lr": t.get("lr"), "batch_size": t.get("batch_size"),
         "schedule": _dict(t.get("schedule")).get("kind"),
-        "basis": t.get("basis"),
+        "basis": _dict(t.get("basis")) or None,
         "linear_fit": _drop_none({"alpha": fit.get("alpha"), "chosen_on": fit.get("chosen_on"),
                                   "validation_marker_error_mm": _number(fit.get("validation_marker_error_mm"))})
         or None,
         "loss": {k: v for k, v in _dict(last.get("train")).items() if _number(v) is not None} or None,
-        "residuals": t.get("residuals"), "canonical": t.get("canonical"),
+        "residuals": _list(t.get("residuals")) or None, "canonical": t.get("canonical"),
     }
     return _drop_none(out)
 
@@ -496,6 +496,9 @@ def _evaluation(path: Path, verify: bool) -> dict:
                              "eval -o REPORT.json")
         rows = [r for r in report["rows"] if isinstance(r, dict)]
         source = "json"
+    labels = ("shot", "muscle", "landmarks", "method", "architecture", "ablation")
+    rows = [{k: (json.dumps(v) if k in labels and v is not None and not isinstance(v, str) else v)
+             for k, v in r.items()} for r in rows]
     shots = []
     for s in _list(report.get("shots")):
         if isinstance(s, dict):
@@ -521,9 +524,9 @@ def _evaluation(path: Path, verify: bool) -> dict:
                "rows": len(rows), "all": table}
     if report.get("canonical"):
         summary["canonical"] = report["canonical"]
-    if report.get("truth_regions"):
+    if _list(report.get("truth_regions")):
         summary["truth_regions"] = len(report["truth_regions"])
-    if report.get("by_muscle"):
+    if _list(report.get("by_muscle")):
         summary["by_muscle"] = len(report["by_muscle"])
     return summary
 
@@ -775,7 +778,7 @@ def _export_text(s: dict) -> str:
         lines.append(f"  {name}: {_fmt(layer.get('vertices'))} vertices, {_fmt(layer.get('faces'))} faces, files "
                      f"{_fmt(layer.get('files'))}")
     if s.get("muscles"):
-        lines.append(f"muscles: {len(s['muscles'])} ({', '.join(s['muscles'])})")
+        lines.append(f"muscles: {len(s['muscles'])} ({', '.join(map(str, s['muscles']))})")
     lines += _pairs(s, ["views", "retargeted"], "")
     if isinstance(s.get("source"), dict):
         lines.append("source:")
