@@ -395,3 +395,143 @@ def test_detect_on_a_caliscope_layout_without_renaming(tmp_path):
     line = one_error_line(run_soma("detect", recording, "--cameras", tmp_path / "camera_array.toml", "--fps", "30",
                                    "-o", tmp_path / "other.detections.zarr"))
     assert "has no camera 'cam_5' (its cameras: 0, 1)" in line
+
+
+# --- the command on rendered images of a board through known cameras -----------------------------------
+
+
+def render_board_recording(folder, n_cameras=4, n_frames=60, size=(640, 480), seed=0):
+    """Image folders cam_0 .. of a ChArUco board (7 x 5 squares of 10 cm, 8 cm markers, DICT_4X4_50) waved in
+    front of an arc of cameras with distortion, rendered exactly through the camera model: every pixel's
+    ray (the inverse distortion of camera_model) meets the board's plane, which is sampled from OpenCV's board
+    image (blurred by 1 texel against aliasing); grey background, Gaussian noise of 2 grey levels.
+    -> (board, truth CameraRig, board R (F, 3, 3), t (F, 3) board -> world)."""
+    import cv2
+
+    from soma_cli.capture.camera_model import undistort_points
+
+    rng = np.random.default_rng(seed)
+    board = core.Board("charuco", (7, 5), 0.1, 0.08, "DICT_4X4_50")
+    cv_board = cv2.aruco.CharucoBoard(board.squares, board.square_size, board.marker_size,
+                                      cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+    texels_per_m = 1000.0
+    texture = cv2.GaussianBlur(cv_board.generateImage((700, 500), marginSize=0), (0, 0), 1.0)
+    cameras = []
+    for c in range(n_cameras):
+        angle = np.radians(-60 + 120 * c / max(n_cameras - 1, 1))
+        R, t = look_at(np.array([2.2 * np.cos(angle), 2.2 * np.sin(angle), 1.4 + 0.2 * c]), (0.0, 0.0, 1.0))
+        f = 560.0 + 30 * c
+        cameras.append(Camera(name=f"cam_{c}", width=size[0], height=size[1],
+                              K=[[f, 0, 320 + 4 * c], [0, f, 240 - 3 * c], [0, 0, 1]],
+                              dist=[-0.1 + 0.02 * c, 0.03, 0.0, 0.0, 0.0], R=R, t=t, fps=30.0))
+    rig = CameraRig(tuple(cameras))
+    u, v = np.meshgrid(np.arange(size[0], dtype=float), np.arange(size[1], dtype=float))
+    pixels = np.stack([u, v], axis=-1).reshape(1, -1, 2)
+    rays = [np.concatenate([undistort_points(pixels, cam.K[None], cam.dist[None])[0], np.ones((pixels.shape[1], 1))],
+                           axis=1) for cam in rig]
+    points = board.object_points()
+    frame_R, frame_t = np.empty((n_frames, 3, 3)), np.empty((n_frames, 3))
+    for c in range(n_cameras):
+        (folder / f"cam_{c}").mkdir(parents=True)
+    for f in range(n_frames):
+        position = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), rng.uniform(0.8, 1.3)])
+        R_board = (axis_angle_to_matrix(np.array([0.0, 0.0, -np.pi / 2 + rng.uniform(-1.0, 1.0)]))
+                   @ axis_angle_to_matrix(np.array([np.pi / 2 + rng.normal(0, 0.35), 0.0, 0.0]))
+                   @ axis_angle_to_matrix(np.array([0.0, 0.0, rng.normal(0, 0.4)])))
+        t_board = position - R_board @ points.mean(axis=0)
+        frame_R[f], frame_t[f] = R_board, t_board
+        for c, cam in enumerate(rig):
+            image = np.full((size[1], size[0]), 110.0)
+            to_camera = cam.R @ R_board
+            if to_camera[2, 2] > 0.15:  # the printed face turned towards the camera
+                H = np.column_stack([to_camera[:, 0], to_camera[:, 1], cam.R @ t_board + cam.t])
+                on_board = rays[c] @ np.linalg.inv(H).T
+                with np.errstate(all="ignore"):
+                    texel = on_board[:, :2] / on_board[:, 2:3] * texels_per_m - 0.5
+                texel[on_board[:, 2] * np.linalg.det(H) <= 0] = -1e4  # the plane behind the camera
+                maps = texel.reshape(size[1], size[0], 2).astype(np.float32)
+                image = cv2.remap(texture, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=110).astype(float)
+            image = np.clip(image + rng.normal(0, 2.0, image.shape), 0, 255).astype(np.uint8)
+            cv2.imwrite(str(folder / f"cam_{c}" / f"frame_{f:04d}.png"), image)
+    return board, rig, frame_R, frame_t
+
+
+@pytest.fixture(scope="module")
+def board_recording(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("board") / "videos"
+    return folder, *render_board_recording(folder)
+
+
+RENDERED_BOARD = ("--squares", "7x5", "--square-size", "0.1", "--marker-size", "0.08", "--dictionary", "DICT_4X4_50")
+
+
+def aligned_errors(rig, truth):
+    """Per camera: (centre error m, orientation error deg) after the rigid motion that best maps the
+    estimated camera centres onto the true ones."""
+    centres, centres_true = camera_centres(rig.R, rig.t), camera_centres(truth.R, truth.t)
+    mean, mean_true = centres.mean(axis=0), centres_true.mean(axis=0)
+    u, _s, vt = np.linalg.svd((centres_true - mean_true).T @ (centres - mean))
+    align = u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt
+    return [(float(np.linalg.norm(align @ (centres[c] - mean) + mean_true - centres_true[c])),
+             rotation_error_deg(rig.R[c] @ align.T, truth.R[c])) for c in range(len(truth))]
+
+
+def test_calibrate_rendered_board_recovers_the_cameras(board_recording, tmp_path):
+    """4 cameras, 60 rendered 640x480 frames: measured focal lengths within 0.15%, principal points within
+    2.2 px, centres within 1.1 mm, orientations within 0.22 deg (the rig aligned to the truth), RMS 0.26 px
+    (at 40 frames one principal point is 6.6 px off: the camera sees the board in 21 frames). The
+    world is the board at the frame most cameras see: its first inner corner projects where the true
+    corner does, z out of the board's face."""
+    folder, board, truth, frame_R, frame_t = board_recording
+    out = tmp_path / "cameras.json"
+    result = run_soma("calibrate", folder, *RENDERED_BOARD, "--fps", "30", "-o", out)
+    assert result.returncode == 0, result.stderr
+    manifest = json.loads(result.stdout)
+    assert manifest["extrinsics"] is True and manifest["cameras"] == 4 and manifest["rms_px"] < 0.4
+    assert [row["name"] for row in manifest["per_camera"]] == truth.names
+    assert min(row["views"] for row in manifest["per_camera"]) >= 15
+    for name in truth.names:
+        assert re.search(rf"^{name} +640x480 +\d+ +0\.\d\d\d ", result.stderr, re.M)
+    rig = load_cameras(out)
+    assert rig.up == "z" and [c.fps for c in rig] == [30.0] * 4
+    for estimate, true in zip(rig, truth):
+        assert abs(estimate.K[0, 0] / true.K[0, 0] - 1) < 0.005 and abs(estimate.K[1, 1] / true.K[1, 1] - 1) < 0.005
+        assert np.all(np.abs(estimate.K[:2, 2] - true.K[:2, 2]) < 3.0)
+    for centre_error, angle_error in aligned_errors(rig, truth):
+        assert centre_error < 0.005 and angle_error < 0.3
+    frame = manifest["origin_frame"]
+    corner = board.object_points()[0] @ frame_R[frame].T + frame_t[frame]
+    assert np.all(np.abs(project(np.zeros((1, 3)), rig.K, rig.dist, rig.R, rig.t)
+                         - project(corner[None], truth.K, truth.dist, truth.R, truth.t)) < 1.0)
+    # z of the world: out of the board's printed face at that frame, seen from every camera
+    face = -frame_R[frame][:, 2]
+    for c in range(len(rig)):
+        assert np.degrees(np.arccos(np.clip((rig.R[c] @ [0, 0, 1]) @ (truth.R[c] @ face), -1, 1))) < 0.5
+
+
+def test_calibrate_with_fixed_intrinsics_and_other_formats(board_recording, tmp_path):
+    """--intrinsics truth --fix-intrinsics: the intrinsics are written unchanged and the poses are better than
+    with free intrinsics (measured: orientations within 0.02 deg, centres within 0.5 mm); --format caliscope
+    writes camera_array.toml that soma reads (cameras named by their numbers)."""
+    folder, _board, truth, _frame_R, _frame_t = board_recording
+    given = tmp_path / "truth.json"
+    from soma_cli.formats.cameras import save_cameras
+
+    save_cameras(given, truth)
+    out = tmp_path / "camera_array.toml"
+    result = run_soma("calibrate", folder, *RENDERED_BOARD, "--intrinsics", given, "--fix-intrinsics",
+                      "--format", "caliscope", "-o", out)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["format"] == "caliscope"
+    rig = load_cameras(out)
+    assert rig.names == ["0", "1", "2", "3"]
+    for estimate, true in zip(rig, truth):
+        assert np.array_equal(estimate.K, true.K) and np.array_equal(estimate.dist, true.dist)
+    for centre_error, angle_error in aligned_errors(rig, truth):
+        assert centre_error < 0.002 and angle_error < 0.1
+    assert all(camera.fps is None for camera in rig)  # image folders have no frame rate
+    # --origin-frame of a frame without the board is one line
+    line = one_error_line(run_soma("calibrate", folder, *RENDERED_BOARD, "--intrinsics", given, "--origin-frame", "999",
+                                   "-o", tmp_path / "x.json"))
+    assert "--origin-frame 999" in line and not (tmp_path / "x.json").exists()

@@ -87,8 +87,8 @@ def calibrate(
     corner order is ambiguous between cameras, so extrinsics need a ChArUco board.
 
     A table on stderr gives per camera the views used, the reprojection RMS (pixels) and the
-    intrinsics; the manifest line (kind "cameras") gives the file, the format, the overall RMS and per
-    camera its views and RMS. Errors (exit 2, one line): a board never found by a camera (check
+    intrinsics; the manifest line (kind "cameras") gives the file, the format, the overall RMS, the
+    frame of the world's board (origin_frame, null for intrinsics alone) and per camera its views and RMS. Errors (exit 2, one line): a board never found by a camera (check
     --board, --squares, --dictionary, --inverted), too few views, too few frames a camera shares with
     the others, views all at one angle (degenerate poses).
     """
@@ -155,8 +155,8 @@ def calibrate(
         log.detail(f"camera {name}: the board found in {found} of {counts[c]} frames")
 
     try:
-        cameras, rows, rms = _solve(core, board, observations, names, sizes, given, distortion, max_views,
-                                    fix_intrinsics, together, origin_frame, every)
+        cameras, rows, rms, world_frame = _solve(core, board, observations, names, sizes, given, distortion,
+                                                 max_views, fix_intrinsics, together, origin_frame, every)
     except core.CalibrationError as error:
         raise InputError(str(error)) from None
     frame_rates = [fps if fps is not None else source.fps for source in sources]
@@ -168,7 +168,7 @@ def calibrate(
     _print_table(rig, rows)
     log.info(f"{out}: {len(rig)} camera(s), reprojection RMS {rms:.3f} px ({output_format})")
     emit("cameras", out, format=output_format, cameras=len(rig), rms_px=round(rms, 4),
-         extrinsics=together, per_camera=[{"name": camera.name, **row} for camera, row in zip(rig, rows)])
+         extrinsics=together, origin_frame=world_frame, per_camera=[{"name": camera.name, **row} for camera, row in zip(rig, rows)])
 
 
 def _board(kind, squares, square_size, marker_size, dictionary, inverted, legacy):
@@ -205,7 +205,7 @@ def _board(kind, squares, square_size, marker_size, dictionary, inverted, legacy
 
 def _solve(core, board, observations, names, sizes, given, distortion, max_views, fix_intrinsics, together,
            origin_frame, every):
-    """-> ([(K, dist, R, t) per camera], [table row per camera], overall RMS px)."""
+    """-> ([(K, dist, R, t) per camera], [table row per camera], overall RMS px, the world's frame or None)."""
     import numpy as np
 
     n_cameras = len(names)
@@ -222,7 +222,7 @@ def _solve(core, board, observations, names, sizes, given, distortion, max_views
             rows.append({"views": int(result.views.size), "rms_px": round(result.rms, 4)})
             squares += result.rms ** 2 * corners
             counts += corners
-        return cameras, rows, float(np.sqrt(squares / counts))
+        return cameras, rows, float(np.sqrt(squares / counts)), None
 
     if given is not None:
         K = np.stack([camera.K for camera in given])
@@ -256,7 +256,7 @@ def _solve(core, board, observations, names, sizes, given, distortion, max_views
     cameras = [(result.K[c], result.dist[c], R[c], t[c]) for c in range(n_cameras)]
     rows = [{"views": int(result.camera_views[c]), "rms_px": round(float(result.camera_rms[c]), 4)}
             for c in range(n_cameras)]
-    return cameras, rows, result.rms
+    return cameras, rows, result.rms, frame * every
 
 
 def _print_table(rig, rows) -> None:
