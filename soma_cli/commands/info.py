@@ -14,8 +14,9 @@ from soma_cli.errors import InputError
 def info(
     target: Optional[Path] = typer.Argument(
         None, help="A soma store (.zarr), a BVH file, or any file or folder soma writes (a model or export folder, a "
-                   "training checkpoint, an evaluation report, an annotation, suit, subject or cameras file, a TRC or "
-                   "C3D marker file, a manifest line). Omitted: the last manifest line on stdin.",
+                   "training checkpoint, an evaluation report, an annotation, suit, subject or cameras file, a "
+                   "marker file, a mesh, an image or video, a manifest line). Omitted: the last manifest line on "
+                   "stdin.",
         show_default=False),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout instead of text."),
     positions: Optional[Path] = typer.Option(
@@ -30,14 +31,18 @@ def info(
              "every recorded chunk is checked. Model folders: check the weights against the sha256 config.json "
              "records."),
 ) -> None:
-    """Describe what soma wrote: a store (kind, arrays with shape, dtype, chunks, unit and size on disk,
-    attributes, inputs), a BVH file (joints, parents, channel orders, frame count and rate), a model folder
-    (architecture, ablation, template digest, output basis, joints, loss weights, the training record: steps,
-    epochs, convergence, stop reason, frames, validation error, held-out markers, the last loss terms), a
-    training checkpoint, an export folder (format, layers, frames, files, units, up axis), an evaluation report
-    in JSON or CSV (models, shots and their coverage, the table of all shots: MPME, MedPME, P90, DRE > 25 mm
-    per method), an annotation, suit, subject, cameras or skin-weights file, a TRC or C3D marker file, or a
-    saved manifest line. Anything else is an error (exit 2)."""
+    """Describe a store, a BVH file, or any other file or folder soma writes.
+
+    A store: kind, arrays (shape, dtype, chunks, unit where the format knows it, size on disk), attributes,
+    inputs. A BVH file: joints, parents, channel orders, frame count and rate. A model folder: architecture,
+    ablation, template digest, output basis (vertices, controls), joints, loss weights and the training record
+    (steps, epochs, convergence, stop reason, frames, validation error, held-out markers, the last loss terms);
+    a training checkpoint: epoch, step, files. An export folder: format, layers, frames, files, units, up axis.
+    An evaluation report, JSON (-o) or CSV (--csv): models, shots with their coverage, and the table of all
+    shots (MPME, MedPME, P90, DRE > 25 mm per method and landmark set). Annotation, suit, subject, cameras and
+    skin-weights files: what they hold (markers, dictionary, sizes, counts). TRC, C3D and CSV marker files,
+    OBJ, PLY, PC2 and GLB meshes, images and videos: sizes, counts, units and rates; a saved manifest line: its
+    fields. Anything else is one line naming it (exit 2)."""
     from soma_cli.formats import describe
     from soma_cli.formats.manifest import input_path
     from soma_cli.formats.store import SCHEMAS, check_output_parent
