@@ -535,3 +535,48 @@ def test_calibrate_with_fixed_intrinsics_and_other_formats(board_recording, tmp_
     line = one_error_line(run_soma("calibrate", folder, *RENDERED_BOARD, "--intrinsics", given, "--origin-frame", "999",
                                    "-o", tmp_path / "x.json"))
     assert "--origin-frame 999" in line and not (tmp_path / "x.json").exists()
+
+
+def test_a_camera_one_frame_late_is_warned_about(board_recording, tmp_path):
+    """cam_3's images shifted by one frame (its frame t is the others' t + 1): the calibration still ends, and
+    a warning names cam_3 as fitting far worse than the others, likely out of sync."""
+    folder, _board, _truth, _frame_R, _frame_t = board_recording
+    shifted = tmp_path / "videos"
+    shutil.copytree(folder, shifted)
+    frames = sorted((shifted / "cam_3").iterdir())
+    for index, path in enumerate(frames):
+        if index == 0:
+            path.unlink()
+        else:
+            path.rename(path.with_name(f"frame_{index - 1:04d}.png"))
+    result = run_soma("calibrate", shifted, *RENDERED_BOARD, "-o", tmp_path / "cameras.json")
+    assert result.returncode == 0, result.stderr
+    warnings = [line for line in result.stderr.splitlines() if line.startswith("soma: warning:")]
+    assert any("camera cam_3: reprojection RMS" in line and "out of sync" in line for line in warnings), result.stderr
+    assert not any("camera cam_0" in line or "camera cam_1" in line for line in warnings)
+    assert any("different frame counts" in line for line in warnings)
+
+
+def test_intrinsics_option_needs_several_cameras(tmp_path):
+    given = tmp_path / "given.json"
+    from soma_cli.formats.cameras import save_cameras
+
+    save_cameras(given, load_cameras(TUTORIAL_CHARUCO_YML))
+    line = one_error_line(run_soma("calibrate", CHARUCO_TUTORIAL, *TUTORIAL_BOARD, "--intrinsics", given,
+                                   "-o", tmp_path / "x.json"))
+    assert "--intrinsics" in line and "several cameras" in line
+
+
+def test_inverted_board_needs_inverted():
+    """A white-on-black print of the tutorial board (the photo inverted): found only with inverted = True,
+    at the same corners."""
+    import cv2
+
+    image = cv2.imread(str(CHARUCO_TUTORIAL / "img_00.jpg"))
+    normal = core.BoardDetector(core.Board("charuco", (5, 7), 0.04, 0.02, "DICT_6X6_250")).detect(image)
+    inverted_board = core.Board("charuco", (5, 7), 0.04, 0.02, "DICT_6X6_250", inverted=True)
+    assert np.isfinite(normal).all()
+    assert not np.isfinite(core.BoardDetector(core.Board("charuco", (5, 7), 0.04, 0.02, "DICT_6X6_250"))
+                           .detect(255 - image)).any()
+    found = core.BoardDetector(inverted_board).detect(255 - image)
+    assert np.isfinite(found).all() and np.max(np.abs(found - normal)) < 0.1

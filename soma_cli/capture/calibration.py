@@ -18,7 +18,7 @@ The steps, each a pure function:
   intrinsics:  calibrate_intrinsics(board, pixels (V, N, 2), size) -> Intrinsics (OpenCV's calibrateCamera)
   extrinsics:  initial_rig(...) -> camera and board poses chained through the views cameras share, then
                bundle_adjust(...) -> every camera's pose (and intrinsics, unless fixed) and every board pose,
-               a sparse least-squares problem solved by scipy.optimize.least_squares
+               a sparse least-squares problem (Levenberg-Marquardt on scipy.sparse normal equations)
   world:       board_world(...) -> the poses re-expressed in the frame of the board at one frame.
 Problems of the data (a board never seen, too few shared views, degenerate poses) raise CalibrationError
 with a message naming the camera; the command turns it into one line and exit 2.
@@ -382,12 +382,10 @@ def initial_rig(board_R: np.ndarray, board_t: np.ndarray, names: list[str], refe
 
 def _robust_pose_mean(rotations: np.ndarray, translations: np.ndarray):
     """(M, 3, 3), (M, 3) estimates of one rigid transform -> its robust mean (R (3, 3), t (3,))."""
-    vectors = matrix_to_axis_angle(rotations)
     medoid = int(np.argmin([np.sum(_angles(rotations, rotation)) for rotation in rotations]))
     close = _angles(rotations, rotations[medoid]) < np.radians(10.0)
     u, _s, vt = np.linalg.svd(rotations[close].sum(axis=0))
     mean = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
-    del vectors
     return mean, np.median(translations[close], axis=0)
 
 

@@ -11,6 +11,7 @@ import typer
 from soma_cli.errors import InputError
 from soma_cli.runtime import log
 
+POOR_FIT_FACTOR, POOR_FIT_PX = 3.0, 1.0  # a camera whose RMS is above both (factor x the median): warned about
 DEFAULT_OUTPUTS = {"soma": "cameras.json", "aniposelib": "calibration.toml", "pose2sim": "calibration.toml",
                    "caliscope": "camera_array.toml"}
 
@@ -88,9 +89,11 @@ def calibrate(
 
     A table on stderr gives per camera the views used, the reprojection RMS (pixels) and the
     intrinsics; the manifest line (kind "cameras") gives the file, the format, the overall RMS, the
-    frame of the world's board (origin_frame, null for intrinsics alone) and per camera its views and RMS. Errors (exit 2, one line): a board never found by a camera (check
-    --board, --squares, --dictionary, --inverted), too few views, too few frames a camera shares with
-    the others, views all at one angle (degenerate poses).
+    frame of the world's board (origin_frame, null for intrinsics alone) and per camera its views and
+    RMS. Errors (exit 2, one line): a board never found by a camera (check --board, --squares,
+    --dictionary, --inverted), too few views, too few frames a camera shares with the others, views
+    all at one angle (degenerate poses). A camera whose RMS is over 3 times the others' median (and
+    over 1 px) is warned about: out of sync, or moved during the recording.
     """
     import numpy as np
 
@@ -123,6 +126,9 @@ def calibrate(
         raise InputError(f"{out.parent}: no such folder for the output")
 
     given = None
+    if intrinsics is not None and not together:
+        raise InputError("--intrinsics is the start of a calibration of several cameras together (their poses); "
+                         "to calibrate one camera's intrinsics, leave it out")
     if intrinsics is not None:
         rig = load_cameras(intrinsics)
         given = [rig[i] for i in match_cameras(names, rig, intrinsics)]
@@ -212,9 +218,6 @@ def _solve(core, board, observations, names, sizes, given, distortion, max_views
     if not together:
         cameras, rows, squares, counts = [], [], 0.0, 0
         for c in range(n_cameras):
-            if given is not None and fix_intrinsics:
-                raise core.CalibrationError("--fix-intrinsics with one camera or --intrinsics-only leaves nothing "
-                                            "to calibrate")
             result = core.calibrate_intrinsics(board, observations[c], sizes[c], distortion=distortion,
                                                max_views=max_views, camera=names[c])
             cameras.append((result.K, result.dist, np.eye(3), np.zeros(3)))
@@ -239,6 +242,11 @@ def _solve(core, board, observations, names, sizes, given, distortion, max_views
         result = core.bundle_adjust(board, observations, K, dist, R, t, frame_R, frame_t,
                                     fix_intrinsics=fix_intrinsics)
     log.detail(f"bundle adjustment: {result.iterations} iterations, RMS {result.rms:.3f} px")
+    median = float(np.median(result.camera_rms))
+    for c in range(n_cameras):
+        if result.camera_rms[c] > max(POOR_FIT_FACTOR * median, POOR_FIT_PX):
+            log.warn(f"camera {names[c]}: reprojection RMS {result.camera_rms[c]:.2f} px, the other cameras' median "
+                     f"{median:.2f} px: is it out of sync with them (a frame offset), or did it move during the recording?")
     seen = np.isfinite(observations).all(axis=-1).any(axis=-1)           # (C, F)
     posed = np.isfinite(result.frame_t).all(axis=1)
     if origin_frame is None:
