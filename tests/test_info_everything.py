@@ -55,7 +55,7 @@ def run(tiny_subject, tmp_path_factory):
         soma(f"export_{fmt}", "export", "p.zarr", "-f", fmt, "--frames", "0:1" if fmt == "png" else "0:3",
              "--layer", "skin", "--layer", "muscle", "-o", f"export_{fmt}")
     soma("eval", "eval", "--model", "linear", "--compare", "mlp", "r.zarr", "--bind", "c.zarr",
-         "--allow-training-shots", "--csv", "eval.csv", "-o", "eval.json")
+         "--allow-training-shots", "--by-muscle", "--csv", "eval.csv", "-o", "eval.json")
     for fmt in ("trc", "c3d", "csv"):
         soma(f"export_{fmt}", "export", "f.zarr", "-f", fmt, "-o", f"markers.{fmt}")
     paths = {"annotation": work / "annotation.json", "detections": work / "d.zarr", "tracks": work / "t.zarr",
@@ -250,7 +250,9 @@ def test_info_evaluation_reports_json_and_csv(run):
     text_csv, c = info(run, run["paths"]["eval_csv"])
     with open(run["paths"]["eval_csv"], newline="") as stream:
         rows = list(csv.DictReader(stream))
-    assert c["format"] == "csv" and c["rows"] == len(rows) == len(report["rows"])
+    assert c["format"] == "csv" and c["rows"] == len(report["rows"]) and s["rows"] == len(report["rows"])
+    assert c["by_muscle"] == s["by_muscle"] == len(report["by_muscle"]) > 0
+    assert len(rows) == len(report["rows"]) + len(report["by_muscle"])
     assert [m["name"] for m in c["models"]] == ["linear", "mlp"]
     assert [x["name"] for x in c["shots"]] == [x["name"] for x in report["shots"]]
     assert [(r["method"], r["landmarks"], r["mpme_mm"], r["p90_mm"]) for r in c["all"]] == \

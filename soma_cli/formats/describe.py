@@ -486,8 +486,10 @@ TABLE_COLUMNS = ("frames", "observations", "mpme_mm", "medpme_mm", "p90_mm", "dr
 
 def _evaluation(path: Path, verify: bool) -> dict:
     if path.suffix.lower() == ".csv":
-        rows = _csv_rows(path)
-        report = {"models": [], "shots": []}
+        rows = _csv_rows(path)  # the rows, then the --by-muscle rows (muscle other than "all")
+        by_muscle = [r for r in rows if r.get("muscle") not in (None, "all")]
+        rows = [r for r in rows if r.get("muscle") in (None, "all")]
+        report = {"models": [], "shots": [], "by_muscle": by_muscle}
         source = "csv"
     else:
         report = _read_json(path, "an evaluation report")
