@@ -521,7 +521,7 @@ def test_calibrate_with_fixed_intrinsics_and_other_formats(board_recording, tmp_
     save_cameras(given, truth)
     out = tmp_path / "camera_array.toml"
     result = run_soma("calibrate", folder, *RENDERED_BOARD, "--intrinsics", given, "--fix-intrinsics",
-                      "--format", "caliscope", "-o", out)
+                      "--format", "caliscope", "-j", "1", "-o", out)  # -j 1: in this process
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout)["format"] == "caliscope"
     rig = load_cameras(out)

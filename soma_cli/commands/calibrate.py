@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
+from soma_cli.commands.options import workers_option
 from soma_cli.errors import InputError
 from soma_cli.runtime import log
 
@@ -69,11 +71,13 @@ def calibrate(
              "out of its printed face. Default: the frame in which the most cameras see the board."),
     fps: Optional[float] = typer.Option(None, "--fps", metavar="HZ", show_default=False,
                                         help="Frame rate recorded in the calibration (default: the videos')."),
+    workers: Optional[int] = workers_option("cameras (the board is found in each camera's frames by one worker)"),
 ) -> None:
     """Calibrate cameras from views of a ChArUco board or a checkerboard.
 
-    Intrinsics. The board's inner corners are found in every frame (OpenCV's CharucoDetector, or
-    findChessboardCorners and cornerSubPix for a checkerboard, which must be seen whole). Of each
+    Intrinsics. The board's inner corners are found in every frame (every --every-th; OpenCV's
+    CharucoDetector, or findChessboardCorners and cornerSubPix for a checkerboard, which must be seen
+    whole), each camera's frames by one of --workers local processes. Of each
     camera's views with at least 6 corners off one line, at most --max-views are chosen to cover the
     image (greedily, on an 8 x 8 grid of cells, the view adding most to the least covered cells), and
     OpenCV's calibrateCamera fits K and --distortion coefficients; views whose error is over 3 times
@@ -103,6 +107,7 @@ def calibrate(
     from soma_cli.formats.cameras import WRITE_FORMATS, load_cameras, save_cameras_as
     from soma_cli.formats.manifest import emit
     from soma_cli.formats.video import open_video
+    from soma_cli.runtime.parallel import absolute, run_tasks
 
     if output_format not in WRITE_FORMATS:
         raise InputError(f"--format must be one of {', '.join(WRITE_FORMATS)}, got {output_format!r}")
@@ -146,15 +151,14 @@ def calibrate(
     n_frames = max(counts)
     observations = np.full((len(sources), n_frames, board.n_corners, 2), np.nan)
     try:
-        detector = core.BoardDetector(board)
+        core.BoardDetector(board)
     except ValueError as error:
         raise InputError(f"the board cannot be built: {error}") from None
-    with log.progress("finding the board", total=sum(counts), unit="frames") as advance:
-        for c, source in enumerate(sources):
-            for index, image in source:
-                if index % every == 0 and index // every < n_frames:
-                    observations[c, index // every] = detector.detect(image)
-                    advance()
+    tasks = [BoardTask(absolute(path), fps, board, every, n_frames) for _name, path in camera_inputs]
+    with log.progress("finding the board", total=len(tasks), unit="cameras") as advance:
+        for c, found in run_tasks(find_board_task, tasks, workers=workers):
+            observations[c] = found
+            advance()
     sizes = [(source.width, source.height) for source in sources]
     for c, name in enumerate(names):
         found = int(np.count_nonzero(np.isfinite(observations[c, :, :, 0]).any(axis=1)))
@@ -175,6 +179,32 @@ def calibrate(
     log.info(f"{out}: {len(rig)} camera(s), reprojection RMS {rms:.3f} px ({output_format})")
     emit("cameras", out, format=output_format, cameras=len(rig), rms_px=round(rms, 4),
          extrinsics=together, origin_frame=world_frame, per_camera=[{"name": camera.name, **row} for camera, row in zip(rig, rows)])
+
+
+@dataclass(frozen=True)
+class BoardTask:
+    """Find the board in every `every`-th frame of one camera's video or image folder (path)."""
+
+    path: str
+    fps: float | None
+    board: object
+    every: int
+    n_frames: int
+
+
+def find_board_task(task: BoardTask):
+    """-> (n_frames, N, 2) the board's corners in frames 0, every, 2 every, ... (NaN = not found)."""
+    import numpy as np
+
+    from soma_cli.capture.calibration import BoardDetector
+    from soma_cli.formats.video import open_video
+
+    detector = BoardDetector(task.board)
+    found = np.full((task.n_frames, task.board.n_corners, 2), np.nan)
+    for index, image in open_video(task.path, fps=task.fps):
+        if index % task.every == 0 and index // task.every < task.n_frames:
+            found[index // task.every] = detector.detect(image)
+    return found
 
 
 def _board(kind, squares, square_size, marker_size, dictionary, inverted, legacy):

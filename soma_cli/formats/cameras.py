@@ -102,6 +102,13 @@ OpenCV FileStorage
     separately); camera_name (optional, default the file name without its extension); R (3x3 or a
     Rodrigues vector) and T (3 values), world to camera, both or neither (default: the camera at the
     world origin looking along +z).
+Written by `soma calibrate --format`
+    aniposelib: [cam_0], [cam_1], ... in camera order with name, size, matrix, distortions, rotation
+    (Rodrigues) and translation, and [metadata]; pose2sim: the same tables keyed by the camera names,
+    with fisheye = false; caliscope (camera_array.toml): [cameras.N] with port = N (the number in the
+    camera's name, else its position), rotation as a 3x3 matrix, error (the reprojection RMS) and
+    ignore = false. Numbers are written in full (shortest round-trip form), so soma reads them back
+    equal (a Rodrigues rotation within 1e-15); caliscope's cameras come back named by their numbers.
 """
 
 FORMAT_DOC = [("Cameras JSON", CAMERAS_JSON_FIELDS), ("Camera calibrations of other tools", CAMERA_IMPORT_FORMATS)]
