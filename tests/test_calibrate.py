@@ -580,3 +580,25 @@ def test_inverted_board_needs_inverted():
                            .detect(255 - image)).any()
     found = core.BoardDetector(inverted_board).detect(255 - image)
     assert np.isfinite(found).all() and np.max(np.abs(found - normal)) < 0.1
+
+
+def test_calibrate_videos(board_recording, tmp_path):
+    """The same recording as MJPG videos cam_0.avi ...: read through soma's video reader, the frame rate comes
+    from the files, and the calibration is the image folders' within MJPG's loss."""
+    import cv2
+
+    from soma_cli.formats.video import write_video
+
+    folder, _board, truth, _frame_R, _frame_t = board_recording
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    for name in truth.names:
+        frames = [cv2.imread(str(path)) for path in sorted((folder / name).iterdir())]
+        write_video(videos / f"{name}.avi", frames, fps=25.0)
+    out = tmp_path / "calibration.toml"
+    result = run_soma("calibrate", videos, *RENDERED_BOARD, "--format", "aniposelib", "-o", out)
+    assert result.returncode == 0, result.stderr
+    rig = load_cameras(out)
+    assert rig.names == truth.names and all(camera.fps == 25.0 for camera in rig)
+    for centre_error, angle_error in aligned_errors(rig, truth):
+        assert centre_error < 0.005 and angle_error < 0.3
