@@ -79,7 +79,8 @@ def calibrate(
     CharucoDetector, or findChessboardCorners and cornerSubPix for a checkerboard, which must be seen
     whole), each camera's frames by one of --workers local processes. Of each
     camera's views with at least 6 corners off one line, at most --max-views are chosen to cover the
-    image (greedily, on an 8 x 8 grid of cells, the view adding most to the least covered cells), and
+    image (greedily, on an 8 x 8 grid of cells: the view covering most cells no chosen view covers, then
+    most of the least covered ones), and
     OpenCV's calibrateCamera fits K and --distortion coefficients; views whose error is over 3 times
     the median are dropped and the camera calibrated again.
 
