@@ -4,9 +4,12 @@
 
 For every shot: the filtered 3D tracks (WORK/SHOT.filtered.zarr) against the true landmarks (median, p95,
 share farther than 20 mm, and the share of the landmark-frames whose correct id was detected in >= 2 cameras
-(WORK/SHOT.detections.zarr, a detection within 5 px of the true corner) that were reconstructed), the bound
-markers (WORK/canonical.zarr) against the true corners, and the LBS baseline (the bind markers driven by the
-shot's motion.bvh) against the true landmarks (mean, median, P90, the paper's LBS row).
+(WORK/SHOT.detections.zarr, a detection within 5 px of the true corner) that were reconstructed: a rate
+conditional on detection), the coverage of the bound landmarks as the paper counts it (observed
+landmark-frames in WORK/SHOT.residuals.zarr over bound landmarks x frames, unconditional) beside the share of
+bound landmark-frames the truth has visible in >= 2 cameras and the share detected in >= 2, the bound markers
+(WORK/canonical.zarr) against the true corners, and the LBS baseline (the bind markers driven by the shot's
+motion.bvh) against the true landmarks (mean, median, P90, the paper's LBS row).
 """
 
 import json
@@ -43,8 +46,8 @@ def main(subject: Path, work: Path) -> None:
     offsets = truth.read("shot_offsets")
     landmarks = truth.read("landmarks")
     table = Table(title=f"soma on the synthetic {meta['preset']} subject: tracks and LBS against the truth (mm)")
-    for column in ("shot", "split", "frames", "track median", "track p95", "> 20 mm", "reconstructed",
-                   "LBS mean", "LBS median", "LBS P90"):
+    for column in ("shot", "split", "frames", "track median", "track p95", "> 20 mm", "reconstructed | id in 2 cams",
+                   "coverage", "visible in 2 cams", "id in 2 cams", "LBS mean", "LBS median", "LBS P90"):
         table.add_column(column, justify="right")
     from soma_cli.body.lbs import linear_blend_skinning, relative_transforms
     from soma_cli.formats.bvh import read_bvh
@@ -58,8 +61,11 @@ def main(subject: Path, work: Path) -> None:
         tracks = open_store(work / f"{shot['name']}.filtered.zarr", "tracks").read("points").astype(np.float64)
         n = min(len(true), len(tracks))
         err = np.linalg.norm(tracks[:n] - true[:n], axis=-1) * 1000
+        corners2d = truth.read("corners2d")[offsets[s]:offsets[s + 1]]
         seen2 = correctly_detected_views(open_store(work / f"{shot['name']}.detections.zarr", "detections"),
-                                         truth.read("corners2d")[offsets[s]:offsets[s + 1]])[:n] >= 2
+                                         corners2d)[:n] >= 2
+        visible2 = (np.isfinite(corners2d[:n]).all(-1).sum(1) >= 2)  # (T, L): in two cameras' images
+        mask = open_store(work / f"{shot['name']}.residuals.zarr", "residuals").read("mask")[:n]
         e = err[np.isfinite(err)]
         motion = read_bvh(subject / shot["motion"])
         bound = np.isfinite(p_bind).all(axis=1)
@@ -69,11 +75,13 @@ def main(subject: Path, work: Path) -> None:
         all_lbs.append(lbs)
         table.add_row(shot["name"], shot["split"], str(n), f"{np.median(e):.2f}", f"{np.percentile(e, 95):.2f}",
                       f"{(e > 20).mean():.2%}", f"{np.isfinite(err[seen2]).mean():.1%}",
+                      f"{mask[:, bound].mean():.1%}", f"{visible2[:, bound].mean():.1%}",
+                      f"{seen2[:, bound].mean():.1%}",
                       f"{lbs.mean():.1f}", f"{np.median(lbs):.1f}", f"{np.percentile(lbs, 90):.1f}")
     e, lbs = np.concatenate(all_err), np.concatenate(all_lbs)
     table.add_row("all", "", "", f"{np.median(e):.2f}", f"{np.percentile(e, 95):.2f}", f"{(e > 20).mean():.2%}", "",
-                  f"{lbs.mean():.1f}", f"{np.median(lbs):.1f}", f"{np.percentile(lbs, 90):.1f}")
-    Console(width=150).print(table)
+                  "", "", "", f"{lbs.mean():.1f}", f"{np.median(lbs):.1f}", f"{np.percentile(lbs, 90):.1f}")
+    Console(width=190).print(table)
     bound = np.isfinite(p_bind).all(axis=1)
     face, bary = truth.read("corner_face"), truth.read("corner_bary")
     from soma_cli.formats.mesh import read_mesh

@@ -184,7 +184,7 @@ def local(subject, tmp_path_factory):
     return paths
 
 
-EVAL_OPTIONS = ("--chunk-frames", "8", "--task-frames", "16", "--by-muscle", "--device", "cpu")
+EVAL_OPTIONS = ("--allow-training-shots", "--chunk-frames", "8", "--task-frames", "16", "--by-muscle", "--device", "cpu")
 
 
 def _detect_options(folder, task_frames: int = 5):

@@ -263,3 +263,21 @@ def test_frame_split_parts_are_disjoint_blocks_covering_every_frame():
     np.testing.assert_array_equal(np.sort(np.concatenate(list(seen.values()))), np.arange(130))
     np.testing.assert_array_equal(seen["validation"], np.r_[40:50, 90:100])  # the fifth block of each five
     assert sum(parts["training"].chunk_lengths()) == 110
+
+
+def test_small_sources_are_read_once():
+    reads = []
+
+    class Counting(training.InMemoryResiduals):
+        def read_chunk(self, index):
+            reads.append(index)
+            return super().read_chunk(index)
+
+    source = Counting(np.zeros((30, 5)), np.zeros((30, 2, 3)), np.ones((30, 2), bool), np.tile(np.eye(4), (30, 1, 1, 1)),
+                      chunk_frames=10)
+    kept = training.cached(source)
+    for _ in range(3):
+        for i in range(3):
+            kept.read_chunk(i)
+    assert sorted(reads) == [0, 1, 2]
+    assert training.cached(source, budget=100) is source  # too big for the budget: read every time

@@ -7,18 +7,26 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from conftest import REPO
 
 from soma_cli.formats.store import open_store
 
 
-def test_pipeline_on_tiny_subject(tiny_subject, tmp_path):
+@pytest.fixture(scope="module")
+def pipeline_run(tiny_subject, tmp_path_factory):
+    """examples/pipeline.sh on the tiny subject, once for the tests of this module: (work folder, result)."""
     env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
-    work = tmp_path / "work"
+    work = tmp_path_factory.mktemp("pipeline") / "work"
     r = subprocess.run(["bash", str(REPO / "examples/pipeline.sh"), "tiny", str(work)], env=env,
-                       capture_output=True, text=True, timeout=1200)
+                       capture_output=True, text=True, timeout=1800)
     assert r.returncode == 0, r.stderr[-3000:]
+    return work, r
+
+
+def test_pipeline_on_tiny_subject(tiny_subject, pipeline_run):
+    work, r = pipeline_run
     print(r.stdout)
     assert "track median" in r.stdout and "LBS P90" in r.stdout
 
@@ -118,19 +126,17 @@ def test_info_on_every_store_kind_the_pipeline_writes(tiny_subject, tmp_path):
         assert f"{kind} store" in text.stdout
 
 
-def test_batch_eval_and_ablations_examples(tiny_subject, tmp_path):
-    """examples/batch_eval.sh and ablations.sh on a pipeline work folder (tiny subject, 3 epochs)."""
+def test_batch_eval_and_ablations_examples(tiny_subject, pipeline_run, tmp_path):
+    """examples/batch_eval.sh and ablations.sh on the pipeline's work folder (tiny subject, 3 epochs)."""
     env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
-    work = tmp_path / "work"
-    r = subprocess.run(["bash", str(REPO / "examples/pipeline.sh"), "tiny", str(work)], env=env,
-                       capture_output=True, text=True, timeout=1200)
-    assert r.returncode == 0, r.stderr[-3000:]
+    work = pipeline_run[0]
     r = subprocess.run(["bash", str(REPO / "examples/ablations.sh"), str(work), "3"], env=env,
                        capture_output=True, text=True, timeout=1200)
     assert r.returncode == 0, r.stderr[-3000:]
     report = json.loads((work / "ablations.json").read_text())
     methods = {row["method"] for row in report["rows"] if row["shot"] == "all"}
-    assert methods == {"LBS", "unet", "linear", "mlp", "no-physics", "no-vector", "no-bi-stretch", "no-vol"}
+    assert methods == {"LBS", "unet", "linear", "mlp", "unet-from-zero", "no-physics", "no-vector", "no-bi-stretch",
+                       "no-vol"}
     ablations = {row["method"]: row["ablation"] for row in report["rows"] if row["shot"] == "all"}
     assert ablations["no-physics"] == "physics" and ablations["no-vol"] == "vol"
 

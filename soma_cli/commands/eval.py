@@ -163,6 +163,20 @@ def evaluate(
     comparing canonical fields keeps that pose error out of the geometry error. Individual muscles are matched
     to the truth's by name (the same vertex counts).
 
+    Held-out markers: a model trained with --holdout-markers gets rows of its own (landmarks "held-out of
+    NAME"), LBS and that model scored on those markers alone, tracking columns only: how well the model
+    interpolates between the markers it saw.
+
+    Coverage: per shot, the paper's coverage, observed bound landmark-frames over bound landmarks x frames.
+
+    By region (truth): the muscle-layer and skin errors, all shots pooled, on the suit region (vertices
+    within 10 cm along the skin of a bound landmark), on the unmarked rest, and binned by that distance
+    (0-1, 1-2.5, 2.5-5, 5-10, 10-20, > 20 cm), each beside predicting none (LBS): report field
+    truth_regions, and a table.
+
+    Training shots: a residuals store a model was trained on (its recorded path) is refused: scores on it
+    measure the fit, not the model (--allow-training-shots scores it anyway).
+
     TRUTH: --truth gives the store for every residuals store. Otherwise a subject folder (subject.json)
     is looked for in the folders holding the residuals store and its recorded inputs (its tracks store,
     canonical store and motion BVH), and its truth store used. A shot of the residuals store is the

@@ -100,7 +100,7 @@ def train(
     field_reach: float = typer.Option(
         REACH_M, "--field-reach", metavar="METRES", min=0.0,
         help="Vertices farther than this along the surface from every training landmark keep the LBS motion "
-             "(the output basis's anchors; see soma-train(1))."),
+             "(the output basis's anchors)."),
     clip: float = typer.Option(1.0, "--clip", metavar="NORM", min=0.0,
                                help="Global gradient-norm clip (the paper's 1.0; 0 = none)."),
     seed: int = typer.Option(0, "--seed", metavar="N", help="Seed of the initial weights, shuffling and dropout."),
@@ -127,13 +127,16 @@ def train(
     skin rides on the muscle layer unless the data say otherwise). Adam, gradient clipping 1.0, batches of
     128 frames, as in the paper.
 
-    How soma departs from the paper, and why (soma-train(1) and soma_cli.model.schedule say more):
-    the fields. The networks predict the displacement at the training landmarks (control points thinned to
+    Where soma departs from the paper, and why (the modules soma_cli.model.schedule, .basis and .linear_fit
+    say more):
+
+    Fields over the whole surface. The networks predict the displacement at the training landmarks (control points thinned to
     2 cm) and the fields over the whole surface are the smoothest ones with those values (the minimisers of
     E_smooth: soma_cli.model.basis), so the learnt deformation does not fade between markers; vertices
     farther than --field-reach along the surface from every training landmark (hands, feet and head on a
     suit that leaves them bare) keep the LBS motion.
-    the start. mlp and unet add a linear map of the pose to their output, fitted in closed form before
+
+    The start. mlp and unet add a linear map of the pose to their output, fitted in closed form before
     training (--linear-start; --arch linear is that fit alone: per-landmark ridge regression, its
     regularisation chosen on validation frames).
     the schedule. The paper's 20 epochs assume 45-minute sessions; soma trains to convergence (--schedule
@@ -143,7 +146,8 @@ def train(
     is E_total on the --validation shots, or else on every fifth block of 25 frames of the training shots,
     which are then kept out of training. --epochs N (or --schedule paper: the paper's 20 at 1e-4) trains a
     fixed number of epochs at a constant rate instead.
-    the priors' cost. Every energy but E_data is evaluated on --prior-frames random frames of each batch.
+
+    The priors' cost. Every energy but E_data is evaluated on --prior-frames random frames of each batch.
 
     --holdout-markers F keeps a fraction F of the bound markers (drawn with --seed) out of training; soma
     eval scores them apart. Each residuals store must have been made with the --bind template (landmark

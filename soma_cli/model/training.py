@@ -120,6 +120,42 @@ class ChainedResiduals:
         return self.sources[s].read_chunk(i)
 
 
+CACHE_BYTES = 128 << 20
+"""Training data up to this size are read once and kept in memory (`cached`); larger sources are read a
+buffer at a time every epoch (bounded memory)."""
+
+
+class CachedResiduals:
+    """A ResidualSource whose chunks are read once and then served from memory."""
+
+    def __init__(self, source: ResidualSource):
+        self.source, self.name = source, source.name
+        self.chunks: dict[int, ResidualChunk] = {}
+
+    def chunk_lengths(self) -> Sequence[int]:
+        return self.source.chunk_lengths()
+
+    def read_chunk(self, index: int) -> "ResidualChunk":
+        if index not in self.chunks:
+            self.chunks[index] = self.source.read_chunk(index)
+        return self.chunks[index]
+
+
+def cached(source: ResidualSource | None, budget: int = CACHE_BYTES):
+    """`source` behind a CachedResiduals when all its frames take at most `budget` bytes (estimated from its
+    first chunk), else `source` itself; None stays None."""
+    if source is None or isinstance(source, CachedResiduals):
+        return source
+    lengths = [int(n) for n in source.chunk_lengths()]
+    first = next((i for i, n in enumerate(lengths) if n), None)
+    if first is None:
+        return source
+    wrapped = CachedResiduals(source)
+    chunk = wrapped.read_chunk(first)
+    per_frame = sum(getattr(chunk, k).nbytes for k in ("features", "delta", "mask", "transforms")) / len(chunk)
+    return wrapped if per_frame * sum(lengths) <= budget else source
+
+
 class FrameSplit:
     """One part of a ResidualSource split in time: every fifth block of `block` consecutive frames (counted
     over the source's frames in order) is the "validation" part, the other frames the "training" part. The
@@ -378,6 +414,7 @@ def fit(model, data_source: ResidualSource, canonical: dict, config: ModelConfig
     if model.architecture == "linear":
         record["fit"] = fit_linear_model(model, data_source, canonical, landmarks, validation_source)
         return [], record
+    data_source = cached(data_source)  # read once for the split, the linear start and training
     frames = sum(data_source.chunk_lengths())
     if validation_source is None and FrameSplit.possible(frames):
         # no validation shots: stop on frames of the training shots the networks never see
@@ -426,6 +463,7 @@ def train(model, data_source: ResidualSource, canonical: dict, config: ModelConf
     if canonical_digest(canonical) != config.canonical_digest:
         raise ValueError("config.canonical_digest is not canonical_digest(canonical): set it from this template")
     device = torch.device(device)
+    data_source, validation_source = cached(data_source), cached(validation_source)
     weights = LossWeights.from_dict(config.loss_weights)
     objective = SomaObjective(canonical, weights, device=device, landmarks=landmarks, prior_frames=prior_frames)
     n_landmarks = int(np.asarray(canonical["marker_face"]).shape[0])
