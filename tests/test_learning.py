@@ -7,20 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from test_model import at_markers, limb, limb_motion, planted_bulge
+from test_model import at_markers, limb, limb_motion, one_torch_thread, planted_bulge  # noqa: F401 (fixture)
 
 from soma_cli.commands.train import held_out_landmarks
 from soma_cli.model import basis, linear_fit, training
 from soma_cli.model.losses import marker_interpolation
 from soma_cli.model.schedule import Schedule, plateau_reached
-
-
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def markered_limb(n_markers=150, seed=0, n_around=16, n_along=30):
