@@ -197,9 +197,11 @@ def test_a_non_finite_loss_stops_training_with_the_step_named(tmp_path):
     features[25:] = np.nan  # what a damaged chunk would feed
     model, config, _ = training.new_model(canonical, ["root", "elbow", "wrist"], seed=0)
     source = training.InMemoryResiduals(features, delta, mask, transforms, chunk_frames=20)
-    with pytest.raises(training.TrainingError, match=r"step \d+ \(epoch 1\): .* is not finite"):
+    with pytest.raises(training.TrainingError, match=r"step \d+ \(epoch 1\): .* is not finite") as raised:
         training.train(model, source, canonical, config, schedule=Schedule(max_steps=10), batch_size=8,
                        checkpoint_dir=tmp_path)
+    assert raised.value.exit_code == 1 and "\n" not in str(raised.value)  # the CLI: one line, exit 1
+    assert training.latest_checkpoint(tmp_path) is None  # the failing round is not checkpointed
 
 
 def test_soma_trains_a_planted_bulge_to_convergence_at_its_defaults(capsys):

@@ -35,7 +35,7 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 import torch
 
-from soma_cli.errors import InputError
+from soma_cli.errors import ComputeError, InputError
 from soma_cli.model.checkpoint import (ModelConfig, canonical_digest, load_training_checkpoint,
                                       read_training_state, save_training_checkpoint)
 from soma_cli.model.losses import LossWeights, SomaObjective
@@ -342,8 +342,9 @@ def _model_settings(config: dict) -> dict:
 
 
 
-class TrainingError(RuntimeError):
-    """Training cannot go on (a non-finite loss or gradient): the message names the step and the energy."""
+class TrainingError(ComputeError):
+    """Training cannot go on (a non-finite loss or gradient): the message names the step and the energy
+    (exit 1, one line)."""
 
 
 def _learning_rate(schedule: Schedule, base: float, step: int, reductions: int) -> float:
