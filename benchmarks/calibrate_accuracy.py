@@ -71,7 +71,7 @@ def read_frames(path):
 
 def corner_noise(folder, truth):
     from soma_cli.capture.calibration import BoardDetector
-    from soma_cli.synth.calibration_shot import BOARD, load_truth
+    from soma_cli.synthetic.calibration_shot import BOARD, load_truth
 
     board_R, board_t = load_truth(folder / "truth/calibration.json")
     detector = BoardDetector(BOARD)
@@ -90,7 +90,7 @@ def corner_noise(folder, truth):
 
 def run_soma(folder, truth, workers):
     from soma_cli.pipeline.calibrate import calibrate
-    from soma_cli.synth.calibration_shot import BOARD
+    from soma_cli.synthetic.calibration_shot import BOARD
 
     out = folder / "soma.json"
     started = time.perf_counter()
@@ -106,7 +106,7 @@ def run_opencv(folder, truth):
     """OpenCV's own ChArUco calibration, per camera -> (K (C, 3, 3), RMS per camera, seconds)."""
     import cv2
 
-    from soma_cli.synth.calibration_shot import BOARD
+    from soma_cli.synthetic.calibration_shot import BOARD
 
     dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, BOARD.dictionary))
     board = cv2.aruco.CharucoBoard(BOARD.squares, BOARD.square_size, BOARD.marker_size, dictionary)
@@ -140,7 +140,7 @@ def run_aniposelib(folder, truth):
     except Exception as error:  # noqa: BLE001 - a missing dependency of a peer is reported, not fatal
         print(f"aniposelib: not run ({type(error).__name__}: {error})", file=sys.stderr)
         return None
-    from soma_cli.synth.calibration_shot import BOARD
+    from soma_cli.synthetic.calibration_shot import BOARD
 
     board = CharucoBoard(BOARD.squares[0], BOARD.squares[1], square_length=BOARD.square_size,
                          marker_length=BOARD.marker_size, marker_bits=4, dict_size=50)
@@ -171,8 +171,8 @@ def tracks_errors(subject, folder, rig, manifest, work):
 
     from soma_cli.formats.store import open_store
     from soma_cli.formats.suit import load_suit
-    from soma_cli.synth.calibration_shot import BOARD, load_truth
-    from soma_cli.synth.subject import write_truth_detections
+    from soma_cli.synthetic.calibration_shot import BOARD, load_truth
+    from soma_cli.synthetic.subject import write_truth_detections
 
     truth_rig = load_cameras(folder / "cameras.json")
     board_R, board_t = load_truth(folder / "truth/calibration.json")
@@ -214,7 +214,7 @@ def main() -> None:
     folder = args.work / "subject"
     board_file = folder / "calibration/board.json"
     render_seconds = None
-    from soma_cli.synth.calibration_shot import BOARD
+    from soma_cli.synthetic.calibration_shot import BOARD
 
     earlier = json.loads(board_file.read_text()) if board_file.is_file() else {}
     if not (earlier.get("frames") == args.frames and earlier.get("board", {}).get("squares") == list(BOARD.squares)
@@ -223,7 +223,7 @@ def main() -> None:
         folder.mkdir(parents=True)
         for name in ("subject.json", "cameras.json"):
             shutil.copy(args.subject / name, folder / name)
-        from soma_cli.synth.calibration_shot import add_calibration_shot
+        from soma_cli.synthetic.calibration_shot import add_calibration_shot
 
         started = time.perf_counter()
         add_calibration_shot(folder, n_frames=args.frames, workers=args.workers)

@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/infer_speed.py [--frames N] [--repeats N] [--threads 1,2] [--work DIR]
 
-The template is the full MakeHuman body of `soma synth` (`synth.body.load_body()`: 12,262 vertices,
+The template is the full MakeHuman body of `soma synth` (`synthetic.body.load_body()`: 12,262 vertices,
 24,520 faces, 31 joints) with muscle and bone layers as inward offsets of 1 and 2 cm along the vertex
 normals (nothing is rendered; the layers' shape does not change the cost). The model is the paper's U-Net
 (widths 512, 1024, 1024) with seeded random weights, its output layers drawn so that the displacements are
@@ -61,7 +61,7 @@ def body_template(n_vertices: int | None = None, n_markers: int = 200, seed: int
     """Canonical-store arrays of the synthetic body (module docstring; n_vertices None: the full mesh, else
     decimated as soma synth's presets do): layers, weights, skeleton, and `n_markers` bound markers (4
     landmarks each) at random points of random skin faces."""
-    from soma_cli.synth.body import load_body
+    from soma_cli.synthetic.body import load_body
 
     body = load_body(n_vertices)
     normals = vertex_normals(body.vertices, body.faces)
@@ -104,9 +104,9 @@ def random_model(template: dict, seed: int = 0, architecture: str = "unet"):
 
 def squats(template: dict, n_frames: int, seed: int = 0):
     """A seeded soma synth squats shot of `n_frames` frames (25 fps) on the template's skeleton ->
-    (formats.bvh Skeleton, synth.motions ExerciseMotion)."""
+    (formats.bvh Skeleton, synthetic.motions ExerciseMotion)."""
     from soma_cli.formats import bvh
-    from soma_cli.synth.motions import FPS, make_motion
+    from soma_cli.synthetic.motions import FPS, make_motion
 
     skeleton = bvh.make_skeleton(template["joint_names"], template["joint_parents"], template["joint_offsets"])
     return skeleton, make_motion("squats", skeleton, duration_s=n_frames / FPS, fps=FPS, seed=seed)

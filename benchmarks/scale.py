@@ -6,7 +6,7 @@
 
 Fixtures (nothing here is timed but the stages):
 - a recording of each length: `soma synth --preset PRESET --no-render --minutes M` (the protocol over and over,
-  its detections store written from the truth: synth.detection_model); `soma annotate` and `soma bind` of the
+  its detections store written from the truth: synthetic.detection_model); `soma annotate` and `soma bind` of the
   first (the recordings share the subject);
 - for detect, rendered video: `soma synth --preset tiny` (6 cameras, 125 frames a shot), whose
   first --detect-cameras videos of the first shot are looped (frames repeated in order) to the two

@@ -5,7 +5,7 @@ coverage and LBS error it gives.
     python benchmarks/synth_paper.py build OUT [--shots LIST]
 
 rigs: for candidate studios, the share of marker-frames (6 frames of each of the ten exercises, posed by
-LBS) that the detection model (synth.detection_model: black side >= what ArUco needs at the view angle,
+LBS) that the detection model (synthetic.detection_model: black side >= what ArUco needs at the view angle,
 all four corners visible) lets at least two cameras decode, beside the share the truth has in view of two
 cameras, and the median projected black side (px). The paper suit: 2,310 markers of 8.5 mm over the
 suit (hood included) of the 6,000-vertex body; the demo suit: 110 of 3.5 cm, no hood.
@@ -33,7 +33,7 @@ EXERCISES = ("walking", "squats", "lunges", "push_ups", "arm_rotation", "bicep_c
 
 def candidate_rigs(suit: str):
     """(label, rings, width, height) of the studios compared for a suit."""
-    from soma_cli.synth.studio import PRESETS, Ring
+    from soma_cli.synthetic.studio import PRESETS, Ring
 
     def zoom(rings, view_height_m):
         return tuple(Ring(r.n_cameras, r.height_m, r.radius_m, r.aim_height_m, view_height_m, r.azimuth_offset_deg)
@@ -62,12 +62,12 @@ def candidate_rigs(suit: str):
 def rigs(suit: str) -> None:
     from soma_cli.body.kinematics import forward_kinematics
     from soma_cli.body.lbs import linear_blend_skinning, relative_transforms
-    from soma_cli.synth.body import load_body
-    from soma_cli.synth.motions import FPS, make_motion
-    from soma_cli.synth.studio import make_studio, required_marker_side_px
-    from soma_cli.synth.subject import EXCLUDED_JOINTS, HOOD_JOINTS, landmark_points, presets
-    from soma_cli.synth.suit import marker_corners, place_markers, suit_coverage
-    from soma_cli.synth.views import landmark_views
+    from soma_cli.synthetic.body import load_body
+    from soma_cli.synthetic.motions import FPS, make_motion
+    from soma_cli.synthetic.studio import make_studio, required_marker_side_px
+    from soma_cli.synthetic.subject import EXCLUDED_JOINTS, HOOD_JOINTS, landmark_points, presets
+    from soma_cli.synthetic.suit import marker_corners, place_markers, suit_coverage
+    from soma_cli.synthetic.views import landmark_views
 
     preset = presets()["paper" if suit == "paper" else "demo"]
     body = load_body(preset.n_vertices, seed=0)

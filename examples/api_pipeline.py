@@ -23,7 +23,7 @@ def main(preset: str, work: Path) -> None:
     subject = Path(os.environ.get("SOMA_SUBJECT") or work / "subject")
     if "SOMA_SUBJECT" not in os.environ:
         shots = "bicep_curls_1,squats_1,bicep_curls_2,squats_2" if preset == "demo" else None
-        soma.synth_subject(subject, preset=preset, shots=shots, preview=True, force=True)
+        soma.synth(subject, preset=preset, shots=shots, preview=True, force=True)
     meta = json.loads((subject / "subject.json").read_text())
 
     # %% The template: the suit's markers found on its texture atlas, bound to the skin

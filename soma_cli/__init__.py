@@ -5,7 +5,7 @@ out, the manifest it would print returned as a dict); the main array functions o
 They are imported when first used, so `import soma_cli` stays as light as `soma --help`:
 
     import soma_cli as soma
-    soma.synth_subject("tiny", preset="tiny")
+    soma.synth("tiny", preset="tiny")
     soma.detect(["tiny/shots/bicep_curls_1/videos"], suit="tiny/suit/suit.json", out="curls.detections.zarr")
     tracks = soma.triangulate("curls.detections.zarr", out="curls.tracks.zarr")
     print(tracks["reconstructed_fraction"])
@@ -23,8 +23,8 @@ __version__ = "0.1.0"
 
 PIPELINE: dict[str, str] = {
     # name: "module" under soma_cli.pipeline (the function of that name), or "module:function"; in the order
-    # of the main job. synth's is synth_subject: soma_cli.synth is the synthetic-subject package.
-    "synth_subject": "synth:synth", "calibrate": "calibrate", "detect": "detect", "triangulate": "triangulate",
+    # of the main job.
+    "synth": "synth", "calibrate": "calibrate", "detect": "detect", "triangulate": "triangulate",
     "filter_tracks": "filter", "import_markers": "import_markers", "annotate": "annotate", "bind": "bind",
     "residuals": "residuals", "train": "train", "infer": "infer", "evaluate": "evaluate", "export": "export",
     "figure": "figure", "check_store": "check", "info": "info",

@@ -2,7 +2,7 @@
 muscle ray cast, individual-muscle binding, layer checks, and the annotation JSON format.
 
 Synthetic truth: an ellipsoid (icosphere, 5,120 faces) with an xatlas atlas and ArUco markers drawn in 3D
-tangent space by soma_cli.synth.suit (seams, mirrored charts and a duplicated id included); its true
+tangent space by soma_cli.synthetic.suit (seams, mirrored charts and a duplicated id included); its true
 corners are kept as (face, barycentrics), so a detected corner can be checked against the true 3D point.
 Muscles, layers and a 47,500-face torus are built here with their answers known analytically.
 """
@@ -48,7 +48,7 @@ def _sphere(radius: float, centre=(0.0, 0.0, 0.0), subdivisions: int = 3):
 @pytest.fixture(scope="module")
 def scene():
     """The marked ellipsoid: mesh, atlas, layout (two ids printed twice), atlas image, true corners."""
-    from soma_cli.synth import suit as S
+    from soma_cli.synthetic import suit as S
 
     vertices, faces = _ellipsoid()
     atlas = S.make_atlas(vertices, faces, resolution=RESOLUTION)
@@ -375,7 +375,7 @@ def test_merge_reports_every_bad_manual_marker_by_id():
 # ------------------------------------------------------------------------------------ landmark binding
 
 def test_bind_landmarks_reproduces_true_corners_and_weights(scene):
-    from soma_cli.synth.suit import atlas_pixels
+    from soma_cli.synthetic.suit import atlas_pixels
 
     atlas, vertices, faces = scene["atlas"], scene["vertices"], scene["faces"]
     true_px = atlas_pixels(atlas, scene["corner_face"], scene["corner_bary"])    # (M, 4, 2), exact

@@ -22,7 +22,7 @@ def test_import_is_light_and_every_exported_name_resolves():
     assert out.strip() == "[]"
     import soma_cli
 
-    import soma_cli.synth.body  # noqa: F401 - a subpackage import must not hide the function of its name
+    import soma_cli.synthetic.body  # noqa: F401 - a subpackage import must not hide the function of its name
 
     for name in soma_cli.__all__:
         if name == "__version__":
@@ -30,7 +30,7 @@ def test_import_is_light_and_every_exported_name_resolves():
         function = getattr(soma_cli, name)
         assert callable(function) and function.__name__ == soma_cli.location(name)[1], name
         assert (function.__doc__ or "").strip(), name
-    assert not set(soma_cli.__all__) & {"synth", "model", "body", "capture", "formats", "evaluation", "render"}
+    assert not set(soma_cli.__all__) & {"synthetic", "model", "body", "capture", "formats", "evaluation", "render"}
     with pytest.raises(AttributeError):
         soma_cli.no_such_function  # noqa: B018
 
@@ -45,7 +45,7 @@ def test_pipeline_functions_take_their_commands_options():
 
     root = typer.main.get_command(app)
     command_of = {"filter_tracks": "filter", "import_markers": "import", "evaluate": "eval", "check_store": "check",
-                  "synth_subject": "synth"}
+                  }
     checked = 0
     for name in soma_cli.PIPELINE:
         command = root.commands[command_of.get(name, name)]

@@ -2,8 +2,8 @@
 
 The subject (`synthetic_subject`, built once per test session and shared with tests/test_residuals_cmd.py):
 the bundled MakeHuman body decimated to 2,500 vertices, its muscle and bone layers and individual muscles
-(soma_cli.synth.layers / muscles), an xatlas atlas with 60 ArUco markers of 4 cm drawn in 3D
-(soma_cli.synth.suit), the true corners as (face, barycentrics). Files are written in the subject folder
+(soma_cli.synthetic.layers / muscles), an xatlas atlas with 60 ArUco markers of 4 cm drawn in 3D
+(soma_cli.synthetic.suit), the true corners as (face, barycentrics). Files are written in the subject folder
 layout (soma_cli.formats.subject), plus `true.annotation.json`: the atlas pixels of the true corners of
 every marker but three (declared missing), i.e. a perfect manual annotation.
 
@@ -51,10 +51,10 @@ def synthetic_subject() -> dict:
     from soma_cli.formats.mesh import read_obj_uv, write_obj
     from soma_cli.formats.subject import load_skin_weights, save_skin_weights, write_subject_json
     from soma_cli.formats.suit import save_suit
-    from soma_cli.synth import suit as S
-    from soma_cli.synth.body import load_body
-    from soma_cli.synth.layers import make_layers
-    from soma_cli.synth.muscles import make_muscles
+    from soma_cli.synthetic import suit as S
+    from soma_cli.synthetic.body import load_body
+    from soma_cli.synthetic.layers import make_layers
+    from soma_cli.synthetic.muscles import make_muscles
 
     root = Path(tempfile.mkdtemp(prefix="soma-bind-test-")) / "subject"
     atexit.register(shutil.rmtree, root.parent, True)

@@ -85,7 +85,7 @@ def corner_noise_rms(folder):
     noise the renderer (texture sampling, blur, sensor noise, MJPG) leaves in the corners."""
     from soma_cli.capture.calibration import BoardDetector
     from soma_cli.formats.video import open_video
-    from soma_cli.synth.calibration_shot import BOARD, load_truth
+    from soma_cli.synthetic.calibration_shot import BOARD, load_truth
 
     rig = load_cameras(folder / "cameras.json")
     board_R, board_t = load_truth(folder / "truth/calibration.json")
@@ -132,8 +132,8 @@ def test_tracks_with_the_recovered_calibration(tiny_subject, shot, recovered, tm
     0.15 px noise alone); the issue's 10% is measured on the benchmark's longer shot."""
     from soma_cli.formats.store import open_store
     from soma_cli.formats.suit import load_suit
-    from soma_cli.synth.calibration_shot import BOARD, load_truth
-    from soma_cli.synth.subject import write_truth_detections
+    from soma_cli.synthetic.calibration_shot import BOARD, load_truth
+    from soma_cli.synthetic.subject import write_truth_detections
 
     folder, _manifest = shot
     rig, manifest = recovered
@@ -166,6 +166,6 @@ def test_tracks_with_the_recovered_calibration(tiny_subject, shot, recovered, tm
 
 def test_the_command_s_default_frames_are_the_shot_s():
     from soma_cli.pipeline.synth import DEFAULT_CALIBRATION_FRAMES
-    from soma_cli.synth.calibration_shot import DEFAULT_FRAMES
+    from soma_cli.synthetic.calibration_shot import DEFAULT_FRAMES
 
     assert DEFAULT_CALIBRATION_FRAMES == DEFAULT_FRAMES

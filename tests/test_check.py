@@ -1,5 +1,5 @@
 """soma check: per-camera and per-marker reports of detections and tracks stores of the tiny subject's truth
-(synth.detection_model's detections of its first shot), a camera shifted by one frame found with the right
+(synthetic.detection_model's detections of its first shot), a camera shifted by one frame found with the right
 offset, a camera with a wrong calibration found far worse, no markers found, and fractions over the landmarks in
 play; the time-offset core on projected points with known offsets."""
 
@@ -33,7 +33,7 @@ def truth_shot(subject: Path):
 
 
 def write_detections(path: Path, corners, side, angle, suit, rig, seed=0):
-    from soma_cli.synth.subject import write_truth_detections
+    from soma_cli.synthetic.subject import write_truth_detections
 
     write_truth_detections(path, corners, side, angle, suit, rig, seed=seed, inputs=[])
     return path

@@ -116,7 +116,7 @@ def test_retarget_from_a_z_up_world():
 
 def test_retarget_walk01_onto_the_makehuman_a_pose_rig():
     """A real T-pose capture (walk01, 19 joints) onto the bundled CMU rig in MakeHuman's A-pose (31 joints)."""
-    from soma_cli.synth.body import JOINT_NAMES, read_base_mesh, read_rig
+    from soma_cli.synthetic.body import JOINT_NAMES, read_base_mesh, read_rig
 
     motion, sk, rotations, translations = _walk()
     parents, heads, _, _ = read_rig(read_base_mesh()[0])

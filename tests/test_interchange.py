@@ -449,7 +449,7 @@ def test_completed_values_are_the_values_the_commands_accept():
     from soma_cli.model.networks import ARCHITECTURES
     from soma_cli.render import figure as figure_render
     from soma_cli.runtime.devices import DEVICES
-    from soma_cli.synth.subject import presets
+    from soma_cli.synthetic.subject import presets
 
     assert VALUE_COMPLETIONS[("train", "--arch")] == ARCHITECTURES
     assert VALUE_COMPLETIONS[("synth", "--preset")] == tuple(presets())

@@ -18,7 +18,7 @@ LAYERS = (
     ("<root>", "app", "manpages", "__main__"),
     ("commands",),
     ("pipeline",),
-    ("synth", "viewer"),
+    ("synthetic", "viewer"),
     ("formats", "render", "evaluation", "web"),
     ("capture", "body", "anatomy", "geometry", "model"),
     ("runtime",),

@@ -1,9 +1,9 @@
-"""The synthetic subject's body, rig, layers, individual muscles and true soft-tissue field (soma_cli.synth)."""
+"""The synthetic subject's body, rig, layers, individual muscles and true soft-tissue field (soma_cli.synthetic)."""
 
 import numpy as np
 import pytest
 
-from soma_cli.synth.body import JOINT_NAMES, closed_surface_problem, load_body, read_base_mesh
+from soma_cli.synthetic.body import JOINT_NAMES, closed_surface_problem, load_body, read_base_mesh
 
 CMU_JOINTS = [
     "Hips", "LHipJoint", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase", "RHipJoint", "RightUpLeg",
@@ -38,14 +38,14 @@ def tiny():
 
 @pytest.fixture(scope="module")
 def layers(body):
-    from soma_cli.synth.layers import make_layers
+    from soma_cli.synthetic.layers import make_layers
 
     return make_layers(body.vertices, body.faces, body.weights, body.joint_names)
 
 
 @pytest.fixture(scope="module")
 def tiny_layers(tiny):
-    from soma_cli.synth.layers import make_layers
+    from soma_cli.synthetic.layers import make_layers
 
     return make_layers(tiny.vertices, tiny.faces, tiny.weights, tiny.joint_names)
 
@@ -53,7 +53,7 @@ def tiny_layers(tiny):
 def _closed_and_clean(vertices, faces):
     import trimesh
 
-    from soma_cli.synth.layers import layer_crossings
+    from soma_cli.synthetic.layers import layer_crossings
 
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     assert mesh.is_watertight and mesh.is_winding_consistent
@@ -79,7 +79,7 @@ def test_full_body_is_a_closed_clean_surface(body):
 def test_pockets_are_closed_at_the_slits(body):
     """The eyes and the mouth were deep inward pockets; after closing no skin vertex is hidden from the
     outside along almost every direction (what defined a pocket)."""
-    from soma_cli.synth.body import POCKET_VISIBILITY, ambient_visibility, triangulate_quads
+    from soma_cli.synthetic.body import POCKET_VISIBILITY, ambient_visibility, triangulate_quads
 
     assert np.sum(ambient_visibility(body.vertices, body.faces) < POCKET_VISIBILITY) < 20
     raw_vertices, quads = read_base_mesh()
@@ -199,7 +199,7 @@ def test_too_few_vertices_is_an_input_error():
 def _check_layers(lay, body):
     from soma_cli.geometry.mesh_ops import layer_prism_volumes
     from soma_cli.runtime.imports import import_open3d
-    from soma_cli.synth.layers import layer_crossings
+    from soma_cli.synthetic.layers import layer_crossings
 
     assert np.array_equal(lay.faces, body.faces) and np.array_equal(lay.skin, body.vertices)
     out = {}
@@ -247,7 +247,7 @@ def test_layer_thickness_is_anatomically_plausible(layers, body):
     assert median(muscle, "LeftLeg", back) > 2.5 * median(muscle, "LeftLeg", front)  # calf vs shin
     assert median(muscle, "LeftHandIndex1") < 3.0
     # the caps: nowhere deeper than 0.7 of the body's half thickness
-    from soma_cli.synth.layers import local_thickness
+    from soma_cli.synthetic.layers import local_thickness
 
     half = 0.5 * local_thickness(layers.skin, layers.faces.astype(np.int64), layers.normals)
     assert np.all(layers.fat + layers.muscle_thickness <= 0.7 * half + 1e-9)
@@ -258,14 +258,14 @@ def test_layer_thickness_is_anatomically_plausible(layers, body):
 
 @pytest.fixture(scope="module")
 def muscles(body, layers):
-    from soma_cli.synth.muscles import make_muscles
+    from soma_cli.synthetic.muscles import make_muscles
 
     return make_muscles(body, layers)
 
 
 @pytest.fixture(scope="module")
 def tiny_muscles(tiny, tiny_layers):
-    from soma_cli.synth.muscles import make_muscles
+    from soma_cli.synthetic.muscles import make_muscles
 
     return make_muscles(tiny, tiny_layers)
 
@@ -289,7 +289,7 @@ def _signed_distance(vertices, faces, points):
 def _check_muscles(muscles, lay, body):
     import trimesh
 
-    from soma_cli.synth.layers import layer_crossings
+    from soma_cli.synthetic.layers import layer_crossings
 
     names = [m.name for m in muscles]
     expected = sorted([f"{b}_{s}" for b in EXPECTED_MUSCLES for s in "lr"] + ["abdominals"])
@@ -336,14 +336,14 @@ def test_muscles_tiny(tiny_muscles, tiny_layers, tiny):
 
 @pytest.fixture(scope="module")
 def tissue(body, layers, muscles):
-    from soma_cli.synth.tissue import build_tissue
+    from soma_cli.synthetic.tissue import build_tissue
 
     return build_tissue(body, layers, muscles)
 
 
 @pytest.fixture(scope="module")
 def tiny_tissue(tiny, tiny_layers, tiny_muscles):
-    from soma_cli.synth.tissue import build_tissue
+    from soma_cli.synthetic.tissue import build_tissue
 
     return build_tissue(tiny, tiny_layers, tiny_muscles)
 
@@ -368,7 +368,7 @@ def _sweep(body, degrees, joints=None):
 
 
 def test_tissue_is_zero_at_the_bind_pose(tissue, body):
-    from soma_cli.synth.tissue import true_displacements
+    from soma_cli.synthetic.tissue import true_displacements
 
     rest = np.broadcast_to(np.eye(3), (2, body.n_joints, 3, 3))
     truth = true_displacements(tissue, rest, load=[1.0, 2.0])
@@ -381,7 +381,7 @@ def test_tissue_is_zero_at_the_bind_pose(tissue, body):
 def _check_sweep(tissue, lay, muscles, body, load, volume_tolerance):
     import trimesh
 
-    from soma_cli.synth.tissue import true_displacements
+    from soma_cli.synthetic.tissue import true_displacements
 
     degrees = np.linspace(0.0, 150.0, 7)
     truth = true_displacements(tissue, _sweep(body, degrees), load=load)
@@ -422,9 +422,9 @@ def test_tissue_sweep_full(tissue, layers, muscles, body):
     covered = np.concatenate([m.region for m in muscles])
     elsewhere = np.setdiff1d(np.arange(layers.muscle.shape[0]), covered)
     assert np.all(truth.d_musc[:, elsewhere] == 0.0)
-    # the skin's own motion (synth.sliding): inward at most its limit of the fat, tangentially at most the
+    # the skin's own motion (synthetic.sliding): inward at most its limit of the fat, tangentially at most the
     # fat's shear
-    from soma_cli.synth import sliding
+    from soma_cli.synthetic import sliding
 
     own = truth.d_skin[-1] - truth.d_musc[-1]
     along = np.einsum("nk,nk->n", own, layers.normals)
@@ -440,7 +440,7 @@ def test_tissue_sweep_tiny(tiny_tissue, tiny_layers, tiny_muscles, tiny):
 
 
 def test_tissue_follows_its_joints(tissue, muscles, layers, body):
-    from soma_cli.synth.tissue import true_displacements
+    from soma_cli.synthetic.tissue import true_displacements
 
     truth = true_displacements(tissue, _sweep(body, [0.0, 120.0], joints={"LeftForeArm"}))
     active = {name for name, a in zip(tissue.names, truth.activation[-1]) if a != 0}
@@ -459,7 +459,7 @@ def test_tissue_follows_its_joints(tissue, muscles, layers, body):
 
 def test_tissue_rejects_bad_input(tissue, body):
     from soma_cli.errors import InputError
-    from soma_cli.synth.tissue import true_displacements
+    from soma_cli.synthetic.tissue import true_displacements
 
     with pytest.raises(InputError, match="local rotations"):
         true_displacements(tissue, np.zeros((3, body.n_joints - 1, 3, 3)))
@@ -479,9 +479,9 @@ def _transforms(body, rotations):
 def test_flesh_correctives_keep_every_prism_and_grow_with_the_bend(size, request):
     """Step 4 (the diffused dual-quaternion flesh): nothing at the bind pose, growing with the bend,
     bounded by FLESH_LIMIT_M, and broad; no layer moves through the one beneath along its normal. (Known
-    limit, soma_cli/synth/tissue.py: tangential shear is not bounded, so at large bends some thin prisms of
+    limit, soma_cli/synthetic/tissue.py: tangential shear is not bounded, so at large bends some thin prisms of
     the truth shear past flat.)"""
-    from soma_cli.synth.tissue import CORRECTIVE_FAT_LIMIT, CORRECTIVE_INWARD_LIMIT, FLESH_LIMIT_M, true_displacements
+    from soma_cli.synthetic.tissue import CORRECTIVE_FAT_LIMIT, CORRECTIVE_INWARD_LIMIT, FLESH_LIMIT_M, true_displacements
 
     prefix = "tiny_" if size == "tiny" else ""
     body = request.getfixturevalue("tiny" if size == "tiny" else "body")

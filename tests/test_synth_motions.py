@@ -1,7 +1,7 @@
-"""Procedural protocol motions and the markerless-mocap error model (soma_cli/synth/motions.py).
+"""Procedural protocol motions and the markerless-mocap error model (soma_cli/synthetic/motions.py).
 
 The skeleton is the real bind skeleton of the synthetic subject: joints of the bundled MakeHuman hm08 mesh
-placed by MPFB2's cmu_mb rig, arms straightened into the T-pose by synth.body (no mesh pipeline needed).
+placed by MPFB2's cmu_mb rig, arms straightened into the T-pose by synthetic.body (no mesh pipeline needed).
 Run with `-s` to see the range-of-motion table and the error-model numbers.
 """
 
@@ -15,7 +15,7 @@ import pytest
 from soma_cli.body.kinematics import forward_kinematics
 from soma_cli.body.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from soma_cli.errors import InputError
-from soma_cli.synth import motions as M
+from soma_cli.synthetic import motions as M
 
 DURATION_S = 9.0
 SEEDS = (0, 1)
@@ -23,7 +23,7 @@ SEEDS = (0, 1)
 
 @pytest.fixture(scope="module")
 def skeleton():
-    from soma_cli.synth import body
+    from soma_cli.synthetic import body
 
     vertices, _ = body.read_base_mesh()
     parents, heads, _, knuckles = body.read_rig(vertices)

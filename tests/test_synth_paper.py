@@ -1,19 +1,19 @@
 """The paper preset (`soma synth --preset paper`): its suit layout, its studio, and the bounded-memory path
-that makes its shots (synth.chunked, synth.views), on the layout alone and on a one-shot tiny subject."""
+that makes its shots (synthetic.chunked, synthetic.views), on the layout alone and on a one-shot tiny subject."""
 
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from soma_cli.synth.subject import EXCLUDED_JOINTS, HOOD_JOINTS, presets
+from soma_cli.synthetic.subject import EXCLUDED_JOINTS, HOOD_JOINTS, presets
 
 
 @pytest.fixture(scope="module")
 def paper_suit():
     """The paper preset's body and suit layout (no atlas, no shots): ~10 s."""
-    from soma_cli.synth.body import load_body
-    from soma_cli.synth.suit import place_markers, suit_coverage
+    from soma_cli.synthetic.body import load_body
+    from soma_cli.synthetic.suit import place_markers, suit_coverage
 
     preset = presets()["paper"]
     body = load_body(preset.n_vertices, seed=0)
@@ -78,7 +78,7 @@ def test_paper_suit_covers_forearms_shins_and_back_of_head_only(paper_suit):
             "RightFingerBase", "LeftHandIndex1", "RightHandIndex1", "LThumb", "RThumb"}
     assert not bare & set(counts)
     # without the hood nothing lands on the head (the demo's rule)
-    from soma_cli.synth.suit import suit_coverage
+    from soma_cli.synthetic.suit import suit_coverage
 
     no_hood = suit_coverage(body.vertices, body.faces, body.weights, body.joint_names, EXCLUDED_JOINTS)
     assert no_hood.sum() < covered.sum()
@@ -86,7 +86,7 @@ def test_paper_suit_covers_forearms_shins_and_back_of_head_only(paper_suit):
 
 
 def test_paper_studio_has_120_cameras_at_25_hz_resolving_its_markers(paper_suit):
-    from soma_cli.synth.studio import required_marker_side_px, studio_preset, subject_marker_side_px
+    from soma_cli.synthetic.studio import required_marker_side_px, studio_preset, subject_marker_side_px
 
     preset, body, covered, layout = paper_suit
     ys = body.vertices[:, 1]
@@ -100,17 +100,17 @@ def test_paper_studio_has_120_cameras_at_25_hz_resolving_its_markers(paper_suit)
 
 
 def test_landmark_views_match_pose_truth_views():
-    """synth.views (one projection, the paper preset's path) gives pose_truth's visibility, corners, sides
+    """synthetic.views (one projection, the paper preset's path) gives pose_truth's visibility, corners, sides
     and angles, on a posed body seen by the demo studio."""
     from soma_cli.body.kinematics import forward_kinematics
     from soma_cli.body.lbs import linear_blend_skinning, relative_transforms
     from soma_cli.capture.camera_model import project
-    from soma_cli.synth.body import load_body
-    from soma_cli.synth.motions import make_motion
-    from soma_cli.synth.studio import studio_preset
-    from soma_cli.synth.subject import landmark_points, landmark_visibility, marker_view_geometry
-    from soma_cli.synth.suit import marker_corners, place_markers, suit_coverage
-    from soma_cli.synth.views import landmark_views
+    from soma_cli.synthetic.body import load_body
+    from soma_cli.synthetic.motions import make_motion
+    from soma_cli.synthetic.studio import studio_preset
+    from soma_cli.synthetic.subject import landmark_points, landmark_visibility, marker_view_geometry
+    from soma_cli.synthetic.suit import marker_corners, place_markers, suit_coverage
+    from soma_cli.synthetic.views import landmark_views
 
     body = load_body(2500, seed=0)
     covered = suit_coverage(body.vertices, body.faces, body.weights, body.joint_names, EXCLUDED_JOINTS)
@@ -143,12 +143,12 @@ def test_landmark_views_match_pose_truth_views():
 
 
 def test_chunked_shots_write_the_truth_and_detections(tmp_path):
-    """The paper preset's bounded-memory path (synth.chunked) on a one-shot tiny subject: the truth store
+    """The paper preset's bounded-memory path (synthetic.chunked) on a one-shot tiny subject: the truth store
     holds every shot array but the per-camera 2D ones, the visibility is pose_truth's, the detections are
     the detection model's on the true corners."""
     from soma_cli.formats.cameras import load_cameras
     from soma_cli.formats.store import open_store
-    from soma_cli.synth.subject import build_subject
+    from soma_cli.synthetic.subject import build_subject
 
     preset = replace(presets()["tiny"], shots=("bicep_curls_1",), duration_s=5.0, render=False, chunked=True)
     out = tmp_path / "tiny-chunked"
@@ -161,12 +161,12 @@ def test_chunked_shots_write_the_truth_and_detections(tmp_path):
     assert "corners2d" not in truth and "marker_side_px" not in truth
     visible = truth.read("visible")
     assert 0.1 < visible.mean() < 0.9
-    # the visibility is pose_truth's (synth.subject.landmark_visibility) on the posed true skin
+    # the visibility is pose_truth's (synthetic.subject.landmark_visibility) on the posed true skin
     from soma_cli.body.kinematics import forward_kinematics
     from soma_cli.body.lbs import linear_blend_skinning, relative_transforms
     from soma_cli.body.rotations import rot6d_to_matrix
-    from soma_cli.synth.body import load_body
-    from soma_cli.synth.subject import landmark_visibility
+    from soma_cli.synthetic.body import load_body
+    from soma_cli.synthetic.subject import landmark_visibility
 
     body = load_body(preset.n_vertices, seed=0)
     rig = load_cameras(out / "cameras.json")

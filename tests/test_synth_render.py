@@ -18,7 +18,7 @@ from soma_cli.capture.camera_model import Camera, CameraRig, undistort_points
 from soma_cli.errors import InputError
 from soma_cli.formats import video
 from soma_cli.render import raster
-from soma_cli.synth import studio
+from soma_cli.synthetic import studio
 
 ARUCO = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_1000)
 

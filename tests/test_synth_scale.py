@@ -27,8 +27,8 @@ def test_minutes_and_duration_conflict(tmp_path):
 def recordings(tmp_path_factory):
     """The tiny subject built in this process at 0.2 and 0.6 minutes, with the peak of the memory allocated
     by write_recording (tracemalloc, started when it starts: numpy's arrays included)."""
-    import soma_cli.synth.subject as subject_module
-    from soma_cli.synth.subject import build_subject, presets
+    import soma_cli.synthetic.subject as subject_module
+    from soma_cli.synthetic.subject import build_subject, presets
 
     peaks = {}
     original = subject_module.write_recording
@@ -135,8 +135,8 @@ def test_recording_memory_does_not_grow_with_its_length(recordings):
 def test_recording_motion_is_continuous_and_exactly_long():
     """The protocol over and over: exact frame count, every exercise in order, no jump at the joins (walking
     ends away from the start mark and glides back)."""
-    from soma_cli.synth.body import load_body
-    from soma_cli.synth.motions import PROTOCOL, recording_motion, recording_plan
+    from soma_cli.synthetic.body import load_body
+    from soma_cli.synthetic.motions import PROTOCOL, recording_motion, recording_plan
 
     body = load_body(2500, seed=0)
     plan = recording_plan(130.0, seed=1)

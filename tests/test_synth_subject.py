@@ -140,7 +140,7 @@ def test_bad_preset_and_existing_folder(tmp_path):
 
 
 def test_contact_sheet_frame_sees_the_subject_in_every_camera():
-    from soma_cli.synth.subject import contact_sheet_frame
+    from soma_cli.synthetic.subject import contact_sheet_frame
 
     visible = np.zeros((7, 3, 10), dtype=bool)
     visible[:, 0, :8] = True           # camera 0 sees 8 landmarks in every frame
@@ -155,7 +155,7 @@ def test_vertices_and_shots_options(tmp_path):
     """--vertices decimates the body (weights carried over); --shots films the named protocol shots."""
     from soma_cli.formats.mesh import read_mesh
     from soma_cli.formats.subject import load_skin_weights
-    from soma_cli.synth.motions import PROTOCOL, protocol_shots
+    from soma_cli.synthetic.motions import PROTOCOL, protocol_shots
 
     assert len(protocol_shots("all")) == len(PROTOCOL) == 20
     assert protocol_shots("bicep_curls_1,squats, bicep_curls_1") == ("bicep_curls_1", "squats_1", "squats_2")

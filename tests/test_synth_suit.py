@@ -1,7 +1,7 @@
 """The synthetic marker suit: atlas, placement, drawing in 3D, true corners, and the suit JSON format.
 
 The suit is built once per module on a ~3,000-vertex human body (the bundled MakeHuman body via
-soma_cli.synth.body when present, else a decimated copy of ../shared/data/makehuman-hm08), a 2048
+soma_cli.synthetic.body when present, else a decimated copy of ../shared/data/makehuman-hm08), a 2048
 atlas and 150 markers. Readability is proven with OpenCV's own ArUco detector, twice:
 - on the atlas image itself (what the paper's annotation step does): markers that do not straddle a
   seam and do not lie on a mirrored chart must be found with their id, their corners within ~1 px of
@@ -23,7 +23,7 @@ import pytest
 
 from soma_cli.errors import InputError
 from soma_cli.formats.suit import FORMAT_DOC, load_suit, marker_index, markers_by_id, save_suit
-from soma_cli.synth import suit as S
+from soma_cli.synthetic import suit as S
 
 SHARED_OBJ = Path(__file__).resolve().parents[2] / "shared/data/makehuman-hm08/makehuman/base.obj"
 N_MARKERS = 150
@@ -34,7 +34,7 @@ RESOLUTION = 2048
 def _body(n_vertices: int):
     """(vertices (N, 3) metres Y-up, faces (F, 3)) of a decimated human body."""
     try:
-        from soma_cli.synth.body import load_body
+        from soma_cli.synthetic.body import load_body
     except ImportError:
         load_body = None
     if load_body is not None:
@@ -42,7 +42,7 @@ def _body(n_vertices: int):
         vertices, faces = (body[0], body[1]) if isinstance(body, tuple) else (body.vertices, body.faces)
         return np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
     if not SHARED_OBJ.exists():
-        pytest.skip("no body mesh: soma_cli.synth.body is missing and ../shared/data is not here")
+        pytest.skip("no body mesh: soma_cli.synthetic.body is missing and ../shared/data is not here")
     vertices, faces, group = [], [], None
     for line in SHARED_OBJ.read_text().splitlines():
         if line.startswith("v "):

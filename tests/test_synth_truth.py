@@ -1,4 +1,4 @@
-"""The synthetic subject's truth part by part (soma_cli/synth/tissue.py, sliding.py, jiggle.py, muscles.py):
+"""The synthetic subject's truth part by part (soma_cli/synthetic/tissue.py, sliding.py, jiggle.py, muscles.py):
 each named part stored, summing to the skin's truth, of its documented size on the tiny preset, volume-keeping
 where it must be; the skin slides over the muscle layer; the heavier round bulges more; the jiggle is causal
 and dies out after the motion stops. The parameters are pinned here: a change to them is its own commit, with
@@ -38,7 +38,7 @@ def _rms_mm(d):
 
 def test_parameters_are_the_documented_ones():
     """The truth's parameters, as documented in the modules' docstrings with their references."""
-    from soma_cli.synth import jiggle, sliding, tissue
+    from soma_cli.synthetic import jiggle, sliding, tissue
 
     assert tissue.BULGE_MM == {"biceps": 15.0, "triceps": -5.0, "deltoid": 10.0, "pectoral": 8.0,
                                "latissimus": 8.0, "abdominals": 8.0, "glutes": 12.0, "quadriceps": 15.0,
@@ -90,7 +90,7 @@ def test_each_muscle_keeps_its_volume(truth, tiny_subject):
     """Every individual muscle of the truth is incompressible: its closed mesh keeps its rest volume in every
     frame (to 0.1 %), while bulging by centimetres."""
     from soma_cli.formats.mesh import read_mesh
-    from soma_cli.synth.muscles import closed_volume
+    from soma_cli.synthetic.muscles import closed_volume
 
     store = truth["store"]
     offsets, names = store.attrs["muscle_vertex_offsets"], store.attrs["muscle_names"]
@@ -129,8 +129,8 @@ def test_individual_muscles_are_their_own_shape_change(truth, tiny_subject):
 def test_the_skin_slides_over_the_muscle_layer(truth):
     """|d_skin - d_musc|: millimetres where the fat is squeezed, thinned or slides (the elbows of the curls),
     tangential as well as along the normal."""
-    from soma_cli.synth.body import load_body
-    from soma_cli.synth.layers import make_layers
+    from soma_cli.synthetic.body import load_body
+    from soma_cli.synthetic.layers import make_layers
 
     own = truth["d_skin"] - truth["d_musc"]
     size = np.linalg.norm(own, axis=-1) * 1e3
@@ -168,10 +168,10 @@ def test_info_lists_each_part_with_its_size(truth, tiny_subject):
 
 @pytest.fixture(scope="module")
 def tiny_tissue():
-    from soma_cli.synth.body import load_body
-    from soma_cli.synth.layers import make_layers
-    from soma_cli.synth.muscles import make_muscles
-    from soma_cli.synth.tissue import build_tissue
+    from soma_cli.synthetic.body import load_body
+    from soma_cli.synthetic.layers import make_layers
+    from soma_cli.synthetic.muscles import make_muscles
+    from soma_cli.synthetic.tissue import build_tissue
 
     body = load_body(2500, seed=0)
     layers = make_layers(body.vertices, body.faces, body.weights, body.joint_names)
@@ -195,8 +195,8 @@ def _elbow_motion(body, degrees):
 
 
 def test_bellies_depend_on_angle_and_load_and_keep_volume(tiny_tissue):
-    from soma_cli.synth.muscles import closed_volume
-    from soma_cli.synth.tissue import true_displacements
+    from soma_cli.synthetic.muscles import closed_volume
+    from soma_cli.synthetic.tissue import true_displacements
 
     body, layers, muscles, tissue = tiny_tissue
     rotations, _ = _elbow_motion(body, np.linspace(0.0, 140.0, 8))
@@ -222,7 +222,7 @@ def test_jiggle_is_a_damped_response_that_dies_out():
     """One vertex whose bone moves 10 cm in 0.4 s and stops: the tissue lags while the bone accelerates,
     then rings at its frequency, decaying as exp(-zeta omega t) (the documented damping), and is causal: the
     same cut into chunks."""
-    from soma_cli.synth.jiggle import JiggleParameters, jiggle_world
+    from soma_cli.synthetic.jiggle import JiggleParameters, jiggle_world
 
     fps, f, zeta = 200.0, 6.0, 0.2
     t = np.arange(0, 3.0, 1 / fps)
@@ -248,7 +248,7 @@ def test_jiggle_is_a_damped_response_that_dies_out():
 def test_jiggle_of_a_fast_elbow_decays_after_it_stops(tiny_tissue):
     """Both elbows snapped from 0 to 90 deg in 0.2 s, then held for 1.8 s (25 Hz): the jiggle part moves
     the upper arms' soft tissue by a millimetre or more, and after the stop it decays to under 5 % in 1 s."""
-    from soma_cli.synth.tissue import true_displacements
+    from soma_cli.synthetic.tissue import true_displacements
 
     body, _, _, tissue = tiny_tissue
     t = np.arange(50) / 25.0

@@ -6,7 +6,7 @@ holds it in UV space and to its barycentrics there, and markers the detector mis
 are annotated by hand, corner by corner, possibly on different UV islands; manual annotations are merged
 with the detections and every marker must end with exactly four corners.
 
-Conventions (shared with soma_cli.synth.suit)
+Conventions (shared with soma_cli.synthetic.suit)
 - Atlas of W x H texels; per-face-corner UVs `corner_uv` (F, 3, 2), u right and v up, normalised by W and
   H separately. Atlas pixel (x column, y row) of (u, v): x = u W - 0.5, y = (1 - v) H - 0.5, so integer
   pixels are texel centres, as in OpenCV.

@@ -712,7 +712,7 @@ def _subject(path: Path, verify: bool) -> dict:
 
 
 def truth_parts(attrs: dict) -> list[dict]:
-    """The named parts of a synthetic subject's truth (synth.tissue.PARTS) from its truth store's attributes:
+    """The named parts of a synthetic subject's truth (synthetic.tissue.PARTS) from its truth store's attributes:
     [{"name", "what", "markers_mm", "body_mm"}] (RMS size at the markers' true corners and over the body's
     vertices, all frames), [] for a truth written before soma synth recorded them."""
     parts = attrs.get("parts") if isinstance(attrs, dict) else None

@@ -69,7 +69,7 @@ TRUTH_PARTS = {
     "bellies": "muscle bellies", "sliding": "fat and skin sliding over the muscle layer",
     "correctives": "pose correctives of the flesh", "jiggle": "secondary motion (jiggle)",
 }
-"""The named parts of a synthetic subject's truth (synth.tissue.PARTS), stored as truth arrays part_NAME."""
+"""The named parts of a synthetic subject's truth (synthetic.tissue.PARTS), stored as truth arrays part_NAME."""
 
 SCHEMAS: dict[str, StoreSchema] = {
     "detections": StoreSchema(
@@ -216,7 +216,7 @@ SCHEMAS: dict[str, StoreSchema] = {
             "d_skin": _a("float32", ["T", "N", 3], "true canonical skin displacement (m)"),
             "d_muscles": _a("float32", ["T", "Nm", 3], "true canonical individual-muscle displacement (m)", False),
             **{f"part_{name}": _a("float32", ["T", "N", 3], f"the skin's share of the truth's part {name!r}, "
-                                  f"{what} (m); the parts sum to d_skin (synth.tissue)", False)
+                                  f"{what} (m); the parts sum to d_skin (synthetic.tissue)", False)
                for name, what in TRUTH_PARTS.items()},
             "corner_face": _a("int32", ["L"], "skin face of each true corner"),
             "corner_bary": _a("float32", ["L", 3], "barycentric coordinates of each true corner"),

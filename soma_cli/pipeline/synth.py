@@ -16,7 +16,7 @@ from soma_cli.runtime import log
 
 DEFAULT_PRESET = "demo"
 DEFAULT_SEED = 0
-DEFAULT_CALIBRATION_FRAMES = 250  # synth.calibration_shot.DEFAULT_FRAMES, kept here so that the command needs no numpy
+DEFAULT_CALIBRATION_FRAMES = 250  # synthetic.calibration_shot.DEFAULT_FRAMES, kept here so that the command needs no numpy
 
 
 def synth(out: Path, *, preset: str = DEFAULT_PRESET, seed: int = DEFAULT_SEED, workers: int | None = None,
@@ -31,15 +31,15 @@ def synth(out: Path, *, preset: str = DEFAULT_PRESET, seed: int = DEFAULT_SEED, 
     comma-separated shot and exercise names, instead of the preset's. duration: seconds per shot. minutes:
     one recording-sized shot of that many minutes instead (implies no_render). force: replace a non-empty
     `out`. Bad options or an unwritable folder: InputError, and nothing is left behind.
-    calibration: also film the calibration shot (synth.calibration_shot, `calibration_frames` frames); when
+    calibration: also film the calibration shot (synthetic.calibration_shot, `calibration_frames` frames); when
     `out` is already a subject folder (and not force), only that shot is added to it.
     """
     from soma_cli.runtime.parallel import default_workers
-    from soma_cli.synth.subject import build_subject, presets
+    from soma_cli.synthetic.subject import build_subject, presets
 
     out = Path(out)
     if calibration and not force and (out / "subject.json").is_file():
-        from soma_cli.synth.calibration_shot import add_calibration_shot
+        from soma_cli.synthetic.calibration_shot import add_calibration_shot
 
         return add_calibration_shot(out, n_frames=calibration_frames, workers=workers or default_workers())
 
@@ -52,7 +52,7 @@ def synth(out: Path, *, preset: str = DEFAULT_PRESET, seed: int = DEFAULT_SEED, 
     if minutes is not None:
         import math
 
-        from soma_cli.synth.motions import recording_plan
+        from soma_cli.synthetic.motions import recording_plan
 
         if not math.isfinite(minutes):
             raise InputError(f"--minutes {minutes}: give a number of minutes, e.g. 2")
@@ -62,7 +62,7 @@ def synth(out: Path, *, preset: str = DEFAULT_PRESET, seed: int = DEFAULT_SEED, 
     if duration is not None:
         chosen = replace(chosen, duration_s=float(duration))
     if vertices is not None:
-        from soma_cli.synth.subject import MIN_SUBJECT_VERTICES
+        from soma_cli.synthetic.subject import MIN_SUBJECT_VERTICES
 
         if vertices < MIN_SUBJECT_VERTICES:
             raise InputError(f"--vertices {vertices}: the individual muscles need a body of at least "
@@ -71,7 +71,7 @@ def synth(out: Path, *, preset: str = DEFAULT_PRESET, seed: int = DEFAULT_SEED, 
     if shots is not None:
         if minutes is not None:
             raise InputError("--shots chooses protocol shots and --minutes makes one recording instead: give one of them")
-        from soma_cli.synth.motions import protocol_shots
+        from soma_cli.synthetic.motions import protocol_shots
 
         chosen = replace(chosen, shots=protocol_shots(shots))
     if out.exists() and any(out.iterdir()):
@@ -89,7 +89,7 @@ def synth(out: Path, *, preset: str = DEFAULT_PRESET, seed: int = DEFAULT_SEED, 
                              render=False if no_render or minutes is not None else None, preview=preview,
                              minutes=minutes)
         if calibration:
-            from soma_cli.synth.calibration_shot import add_calibration_shot
+            from soma_cli.synthetic.calibration_shot import add_calibration_shot
 
             add_calibration_shot(partial, n_frames=calibration_frames, workers=workers or default_workers())
     except BaseException as error:

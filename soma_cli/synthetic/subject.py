@@ -1,19 +1,19 @@
 """Build a complete synthetic subject: body and layers, suit, studio, motions, true soft tissue, videos, truth.
 
-This module chains the pure parts of soma_cli.synth (body, layers, muscles, suit, motions, tissue, studio,
+This module chains the pure parts of soma_cli.synthetic (body, layers, muscles, suit, motions, tissue, studio,
 render) and writes the subject folder described in soma-formats(5) ("Subject folder"). Steps, in the order of
 `build_subject`:
 
-1. Body (synth.body.load_body, decimated to the preset's vertex count), muscle and bone layers
-   (synth.layers.make_layers), individual muscles (synth.muscles.make_muscles).
+1. Body (synthetic.body.load_body, decimated to the preset's vertex count), muscle and bone layers
+   (synthetic.layers.make_layers), individual muscles (synthetic.muscles.make_muscles).
 2. Suit: an xatlas atlas of the bind skin, markers placed away from the hands, feet and head (those
    vertices whose skin weight on the hand, foot and head joints exceeds 0.5 carry none), drawn in 3D tangent
    space; the true corners kept as (face, barycentrics). With Preset.hood the back of the head carries
-   markers too (synth.suit.suit_coverage).
-3. Studio: the preset's camera rig framed on the bind body (synth.studio.studio_preset).
-4. Motions: the preset's shots of the protocol (synth.motions.PROTOCOL); each shot's true motion and the
+   markers too (synthetic.suit.suit_coverage).
+3. Studio: the preset's camera rig framed on the bind body (synthetic.studio.studio_preset).
+4. Motions: the preset's shots of the protocol (synthetic.motions.PROTOCOL); each shot's true motion and the
    mocap-corrupted one that becomes its motion.bvh.
-5. True soft tissue per frame (synth.tissue), from the true motion and the shot's load.
+5. True soft tissue per frame (synthetic.tissue), from the true motion and the shot's load.
 6. Posing: the deformed canonical skin is posed by LBS with the true motion; true landmarks are the corners'
    (face, barycentrics) on the posed skin, so they follow the tissue exactly.
 7. Visibility: a landmark is visible in a camera when it projects inside the image, lies in front of it
@@ -21,12 +21,12 @@ render) and writes the subject folder described in soma-formats(5) ("Subject fol
    1 mm tolerance).
 8. Rendering (unless --no-render): every (shot, camera) in a spawn-context process pool: textured, shaded
    render of the posed skin, blur and sensor noise (render.raster.degrade), one video per camera. With
-   --no-render each shot gets a detections store made from the truth instead (synth.detection_model),
+   --no-render each shot gets a detections store made from the truth instead (synthetic.detection_model),
    shots/NAME/detections.zarr, which soma triangulate reads like the output of soma detect.
 9. Truth store and subject.json.
 
 With `minutes` (soma synth --minutes) steps 4-9 make one recording-sized shot instead (`write_recording`):
-the protocol performed over and over (synth.motions.recording_plan), processed in time chunks of
+the protocol performed over and over (synthetic.motions.recording_plan), processed in time chunks of
 `recording_chunk_frames` frames (`pose_truth` on each chunk, then the chunk's slices of the truth store and
 its detections), so memory does not grow with the recording's length.
 """
@@ -40,12 +40,12 @@ import numpy as np
 
 from soma_cli.errors import InputError
 from soma_cli.runtime import log
-from soma_cli.synth.views import BACK_FACING_COSINE, VISIBILITY_TOLERANCE_M
+from soma_cli.synthetic.views import BACK_FACING_COSINE, VISIBILITY_TOLERANCE_M
 
 
 @dataclass(frozen=True)
 class Preset:
-    """What a preset builds. shots: names from synth.motions.PROTOCOL; duration_s per shot."""
+    """What a preset builds. shots: names from synthetic.motions.PROTOCOL; duration_s per shot."""
 
     name: str
     n_vertices: int | None
@@ -62,13 +62,13 @@ class Preset:
     blur_sigma_px: float = 0.6
     noise_sigma: float = 2.0
     hood: bool = False
-    """The suit covers the back of the head (synth.suit.suit_coverage), as the paper's does."""
+    """The suit covers the back of the head (synthetic.suit.suit_coverage), as the paper's does."""
     chunked: bool = False
-    """Shots made in bounded memory by synth.chunked (large rigs; no per-camera 2D arrays in the truth)."""
+    """Shots made in bounded memory by synthetic.chunked (large rigs; no per-camera 2D arrays in the truth)."""
 
 
 def _all_shots() -> tuple[str, ...]:
-    from soma_cli.synth.motions import PROTOCOL
+    from soma_cli.synthetic.motions import PROTOCOL
 
     return tuple(s.name for s in PROTOCOL)
 
@@ -92,7 +92,7 @@ def presets() -> dict[str, Preset]:
 
 MIN_SUBJECT_VERTICES = 2200
 """The fewest body vertices `soma synth --vertices` accepts: below it (measured: 2,000) a muscle's region
-rule (synth.muscles) selects too few vertices of the decimated body."""
+rule (synthetic.muscles) selects too few vertices of the decimated body."""
 
 HOOD_JOINTS = ("Head", "Neck1")
 """Of the excluded joints, those whose skin the suit's hood covers at the back of the head (Preset.hood)."""
@@ -109,7 +109,7 @@ RECORDING_SHOT = "recording"
 """Name of the one shot of `soma synth --minutes`."""
 
 RECORDING_FLESH = False
-"""Whether a --minutes recording's truth has synth.tissue's step 4, the dual-quaternion flesh correctives. Off:
+"""Whether a --minutes recording's truth has synthetic.tissue's step 4, the dual-quaternion flesh correctives. Off:
 they cost ~30 ms a frame on the demo body (two dual-quaternion skinnings and their inversion; measured:
 2 ms a frame without them), twice the rest of a recording's frame, and a scale fixture needs the data's
 size, not that part of its shape. The bulging muscles and squeezed fat (steps 2-3) are there."""
@@ -213,7 +213,7 @@ def _shot_truth(task):
     shot's truth waits to be written."""
     from dataclasses import replace
 
-    from soma_cli.synth.motions import FPS, make_motion, mocap_pose_error
+    from soma_cli.synthetic.motions import FPS, make_motion, mocap_pose_error
 
     (exercise, load, duration_s, shot_seed, body, tissue, faces, corner_face, corner_bary, rig) = task
     true = make_motion(exercise, body, duration_s=duration_s, fps=FPS, seed=shot_seed)
@@ -255,7 +255,7 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
     """Make the subject folder `out` (which must not exist yet or be empty). Returns a summary dict.
 
     minutes: instead of the preset's shots, one recording-sized shot "recording" of that many minutes (the
-    protocol performed over and over, synth.motions.recording_plan), never rendered, its truth and
+    protocol performed over and over, synthetic.motions.recording_plan), never rendered, its truth and
     detections written in time chunks (`write_recording`)."""
     from soma_cli.body.rotations import matrix_to_rot6d
     from soma_cli.formats import bvh as bvh_format
@@ -264,14 +264,14 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
     from soma_cli.formats.store import create_store
     from soma_cli.formats.subject import save_skin_weights, write_subject_json
     from soma_cli.formats.suit import save_suit
-    from soma_cli.synth.body import load_body
-    from soma_cli.synth.layers import make_layers
-    from soma_cli.synth.motions import FPS, PROTOCOL, SPLIT
-    from soma_cli.synth.muscles import make_muscles
-    from soma_cli.synth.studio import studio_preset
-    from soma_cli.synth.suit import (draw_markers, make_atlas, marker_corners, place_markers, suit_coverage,
+    from soma_cli.synthetic.body import load_body
+    from soma_cli.synthetic.layers import make_layers
+    from soma_cli.synthetic.motions import FPS, PROTOCOL, SPLIT
+    from soma_cli.synthetic.muscles import make_muscles
+    from soma_cli.synthetic.studio import studio_preset
+    from soma_cli.synthetic.suit import (draw_markers, make_atlas, marker_corners, place_markers, suit_coverage,
                                      suit_description)
-    from soma_cli.synth import tissue as tissue_model
+    from soma_cli.synthetic import tissue as tissue_model
 
     import cv2
 
@@ -346,7 +346,7 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
                                                           corner_muscle))
         preset = replace(preset, shots=())
     elif preset.chunked:
-        from soma_cli.synth.chunked import write_chunked_shots
+        from soma_cli.synthetic.chunked import write_chunked_shots
 
         shots_meta, render_tasks, arrays = write_chunked_shots(
             out, preset, body=body, tissue=tissue, faces=faces, corner_face=corner_face, corner_bary=corner_bary,
@@ -412,7 +412,7 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
         write_contact_sheet(out / "preview.png", body, faces, atlas, atlas_image, rig, arrays, preset, seed)
 
     # 9. truth store and index
-    if not shots_written:  # (write_recording and synth.chunked wrote theirs as they went)
+    if not shots_written:  # (write_recording and synthetic.chunked wrote theirs as they went)
         offsets = np.concatenate([[0], np.cumsum([m["frames"] for m in shots_meta])]).astype(np.int64)
         with create_store(out / "truth" / "truth.zarr", "truth", force=True,
                           attrs={"shots": [m["name"] for m in shots_meta], "fps": FPS, "cameras": rig.names,
@@ -432,7 +432,7 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
             w.write("d_musc", np.concatenate(arrays["d_musc"]), chunks=(chunk_t, N, 3))
             w.write("d_skin", np.concatenate(arrays["d_skin"]), chunks=(chunk_t, N, 3))
             w.write("d_muscles", np.concatenate(arrays["d_muscles"]), chunks=(chunk_t, arrays["d_muscles"][0].shape[1], 3))
-            # the truth's named parts (synth.tissue.PARTS), each on its own, and their sizes for soma info
+            # the truth's named parts (synthetic.tissue.PARTS), each on its own, and their sizes for soma info
             sizes = []
             for name in tissue_model.PARTS:
                 part = np.concatenate(arrays[f"part_{name}"])
@@ -464,10 +464,10 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
 
 
 def write_truth_detections(path: Path, corners2d, side, angle, suit, rig, *, seed: int, inputs) -> None:
-    """A detections store (the layout soma detect writes) from the truth's corners (synth.detection_model)."""
+    """A detections store (the layout soma detect writes) from the truth's corners (synthetic.detection_model)."""
     from soma_cli.formats.suit import DICTIONARY_SIZES
-    from soma_cli.synth.chunked import write_detection_columns
-    from soma_cli.synth.detection_model import detections_from_truth
+    from soma_cli.synthetic.chunked import write_detection_columns
+    from soma_cli.synthetic.detection_model import detections_from_truth
 
     columns = detections_from_truth(corners2d, side, angle, suit.ids, n_ids=DICTIONARY_SIZES[suit.dictionary],
                                     seed=seed)
@@ -481,15 +481,15 @@ def pose_truth(body, tissue, faces, corner_face, corner_bary, rig, local_rotatio
     translation (T, 3), load scalar or (T,) -> {"tissue": TissueTruth, "posed" (T, N, 3) skin,
     "landmarks", "residuals" (T, L, 3), "visible" (T, C, L) and, with_2d, "corners2d" (T, C, L, 2) (NaN where
     not visible), "side", "angle" (T, C, M) (NaN where the marker is not wholly visible)}.
-    flesh: with synth.tissue's step 4 (the dual-quaternion flesh correctives); without it the flesh follows LBS.
-    jiggle_state: synth.tissue's jiggle state after the frame before these (the previous chunk's
+    flesh: with synthetic.tissue's step 4 (the dual-quaternion flesh correctives); without it the flesh follows LBS.
+    jiggle_state: synthetic.tissue's jiggle state after the frame before these (the previous chunk's
     out["tissue"].jiggle_state; None: the subject at rest before the first frame): the jiggle is causal, so
     a motion cut into time chunks, each given the state the last one left, gets the same truth.
-    with_views: False leaves out "visible" and the 2D arrays (synth.views computes them for large rigs)."""
+    with_views: False leaves out "visible" and the 2D arrays (synthetic.views computes them for large rigs)."""
     from soma_cli.body.kinematics import forward_kinematics
     from soma_cli.body.lbs import linear_blend_skinning, relative_transforms
     from soma_cli.capture.camera_model import project
-    from soma_cli.synth import tissue as tissue_model
+    from soma_cli.synthetic import tissue as tissue_model
 
     local_t = np.broadcast_to(body.offsets, local_rotations.shape[:2] + (3,)).copy()
     local_t[:, 0] = root_translation
@@ -632,9 +632,9 @@ class _DetectionRows:
 
 
 def _detections_attrs(rig, suit, n_frames: int) -> dict:
-    """Root attributes of a detections store made by synth.detection_model (the layout soma detect writes)."""
+    """Root attributes of a detections store made by synthetic.detection_model (the layout soma detect writes)."""
     from soma_cli.formats.cameras import cameras_to_json_dict
-    from soma_cli.synth.detection_model import CORNER_NOISE_PX, MISS_RATE, WRONG_ID_RATE
+    from soma_cli.synthetic.detection_model import CORNER_NOISE_PX, MISS_RATE, WRONG_ID_RATE
 
     C, M = len(rig), len(suit.ids)
     return {
@@ -644,7 +644,7 @@ def _detections_attrs(rig, suit, n_frames: int) -> dict:
         "suit": {"format": "soma-suit", "version": 1, "dictionary": suit.dictionary,
                  "marker_size_m": float(suit.marker_size_m), "quiet_zone_cells": int(suit.quiet_zone_cells),
                  "markers": [{"id": int(i), "instance": int(n)} for i, n in zip(suit.ids, suit.instances)]},
-        "detector": {"model": "synth.detection_model", "miss_rate": MISS_RATE, "corner_noise_px": CORNER_NOISE_PX,
+        "detector": {"model": "synthetic.detection_model", "miss_rate": MISS_RATE, "corner_noise_px": CORNER_NOISE_PX,
                      "wrong_id_rate": WRONG_ID_RATE},
     }
 
@@ -654,8 +654,8 @@ def write_recording(out: Path, minutes: float, *, body, tissue, faces, corner_fa
     """The one shot of `soma synth --minutes`: shots/recording/{motion.bvh, detections.zarr},
     truth/motions/recording.bvh and truth/truth.zarr, all written in time chunks of
     `recording_chunk_frames` frames, so memory does not grow with the length. The motion is the protocol
-    performed over and over (synth.motions.recording_plan, recording_motion); the detections come from the
-    truth by synth.detection_model, seeded per chunk. The soft tissue is synth.tissue's without the flesh
+    performed over and over (synthetic.motions.recording_plan, recording_motion); the detections come from the
+    truth by synthetic.detection_model, seeded per chunk. The soft tissue is synthetic.tissue's without the flesh
     correctives (RECORDING_FLESH). The truth store holds landmarks, residuals, visible,
     pose6d, root_translation and the canonical displacements; the per-camera 2D arrays (corners2d,
     marker_side_px, marker_angle_deg: C x L values per frame) are left out, the detections store stands for
@@ -664,9 +664,9 @@ def write_recording(out: Path, minutes: float, *, body, tissue, faces, corner_fa
     from soma_cli.capture.detection import id_to_marker_table
     from soma_cli.formats.store import create_store
     from soma_cli.formats.suit import DICTIONARY_SIZES
-    from soma_cli.synth.detection_model import detections_from_truth
-    from soma_cli.synth import tissue as tissue_model
-    from soma_cli.synth.motions import FPS, recording_motion, recording_plan
+    from soma_cli.synthetic.detection_model import detections_from_truth
+    from soma_cli.synthetic import tissue as tissue_model
+    from soma_cli.synthetic.motions import FPS, recording_motion, recording_plan
 
     plan = recording_plan(float(minutes) * 60.0, seed=seed, fps=FPS)
     n_frames = sum(segment.n_frames for segment in plan)
@@ -768,7 +768,7 @@ def write_recording(out: Path, minutes: float, *, body, tissue, faces, corner_fa
 def _marker_muscles(muscles, corner_face: np.ndarray, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
     """True landmark -> muscle and marker -> muscle maps, known by construction.
 
-    muscles: synth.muscles.Muscle list, corner_face (M, 4) skin faces of the true corners, n_faces F ->
+    muscles: synthetic.muscles.Muscle list, corner_face (M, 4) skin faces of the true corners, n_faces F ->
     corner_muscle (4M,) int32, marker_muscle (M,) int32, -1 = none.
 
     An individual muscle's top is the patch of muscle-layer faces `region_faces`, and the muscle layer has

@@ -4,7 +4,7 @@ model of a markerless motion capture that turns the true motion into the `motion
 
 Skeleton contract (what `make_motion` needs)
 - Any object with `parents` (J,) (-1 for the root, parents first), `offsets` (J, 3) metres (the root's: its
-  rest world position) and joint names as `names` (formats.bvh.Skeleton) or `joint_names` (synth.body.Body).
+  rest world position) and joint names as `names` (formats.bvh.Skeleton) or `joint_names` (synthetic.body.Body).
   The 31 CMU names must be there (LeftHandIndex1 or MPFB2's LeftHandFinger1 for the index finger).
 - Rest pose = T-pose bind with identity local rotations, so a joint's local frame at rest is the world frame
   and every local rotation below is written about world-at-rest axes.
@@ -82,7 +82,7 @@ import numpy as np
 from soma_cli.body.kinematics import forward_kinematics
 from soma_cli.body.rotations import axis_angle_to_matrix, matrix_to_quaternion
 from soma_cli.errors import InputError
-from soma_cli.synth.body import mirror_joint_name
+from soma_cli.synthetic.body import mirror_joint_name
 
 EXERCISES: tuple[str, ...] = (
     "walking", "squats", "lunges", "push_ups", "arm_rotation",
@@ -295,14 +295,14 @@ def _joint_names(skeleton) -> list[str]:
         names = getattr(skeleton, "joint_names", None)
     if names is None:
         raise InputError("skeleton: has neither `names` nor `joint_names`; pass a formats.bvh.Skeleton or a "
-                         "synth.body.Body")
+                         "synthetic.body.Body")
     return [str(n) for n in names]
 
 
 def _rig(skeleton) -> _Rig:
     """Validate the skeleton and derive body axes and joint frames (module docstring)."""
     from soma_cli.body.kinematics import check_parents
-    from soma_cli.synth.body import shortest_arc
+    from soma_cli.synthetic.body import shortest_arc
 
     names = [_RENAMED.get(n, n) for n in _joint_names(skeleton)]
     try:
@@ -317,7 +317,7 @@ def _rig(skeleton) -> _Rig:
     missing = [n for n in needed if n not in names]
     if missing:
         raise InputError(f"skeleton: joints {', '.join(missing)} missing; the motions need the 31-joint CMU "
-                         "skeleton of synth.body")
+                         "skeleton of synthetic.body")
     index = {n: k for k, n in enumerate(names)}
     rest = np.zeros_like(offsets)
     for k, p in enumerate(parents):

@@ -198,7 +198,7 @@ def add_calibration_shot(subject: Path, *, n_frames: int = DEFAULT_FRAMES, seed:
     from soma_cli.errors import InputError
     from soma_cli.formats.cameras import load_cameras
     from soma_cli.formats.subject import load_subject, write_subject_json
-    from soma_cli.synth.subject import presets
+    from soma_cli.synthetic.subject import presets
 
     subject = Path(subject)
     meta = load_subject(subject).meta

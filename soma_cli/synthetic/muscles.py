@@ -14,7 +14,7 @@ A muscle is a slab under a patch of the muscle layer (numbered as in `make_muscl
    Every muscle vertex sits on the straight segment from a bone-layer vertex to its muscle-layer vertex:
    `layer_vertex` says which, `depth` where (1 = muscle layer, 0 = bone layer).
 
-The rules are written for the bundled body in its T-pose (soma_cli.synth.body, metres, +Y up, +Z front,
+The rules are written for the bundled body in its T-pose (soma_cli.synthetic.body, metres, +Y up, +Z front,
 +X left); the right side mirrors the left.
 """
 
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from soma_cli.errors import ComputeError
-from soma_cli.synth.body import mirror_joint_name
+from soma_cli.synthetic.body import mirror_joint_name
 
 BOTTOM_DEPTH = 0.15
 """How far the bottom of a muscle sits above the bone layer, as a fraction of the local muscle thickness."""
@@ -224,8 +224,8 @@ def muscle_mesh(region_faces: np.ndarray, muscle_layer: np.ndarray, bone_layer: 
 
 def make_muscles(body, layers) -> list[Muscle]:
     """The individual muscles of `MUSCLE_RULES` (left and right where paired) under the layers of `body`
-    (a synth.body.Body and the synth.layers.Layers made from it), in rule order, left before right."""
-    from soma_cli.synth.body import neighbour_mean
+    (a synthetic.body.Body and the synthetic.layers.Layers made from it), in rule order, left before right."""
+    from soma_cli.synthetic.body import neighbour_mean
 
     faces = np.asarray(layers.faces, dtype=np.int64)
     n = len(layers.muscle)

@@ -8,16 +8,16 @@ layers' offset normals, g(x) = smoothstep(clip(x, 0, 1)).
 
 The parts (`PARTS`; truth store arrays part_NAME, (T, N, 3), the skin's share of each; they sum to d_skin):
   bellies      the muscle bellies, load- and angle-dependent, each muscle keeping its volume (steps 1-2);
-  sliding      the skin and its fat moving over the muscle layer (step 3, synth.sliding);
+  sliding      the skin and its fat moving over the muscle layer (step 3, synthetic.sliding);
   correctives  the flesh's pose correctives, what the template's LBS lacks at the joints (step 4);
-  jiggle       velocity-dependent secondary motion of the soft regions (step 5, synth.jiggle).
+  jiggle       velocity-dependent secondary motion of the soft regions (step 5, synthetic.jiggle).
   d_skin  = bellies + sliding + correctives + jiggle,
   d_musc  = bellies + correctives_musc + jiggle  (the muscle layer: no sliding; its own correctives),
   so d_skin - d_musc = sliding + (correctives - correctives_musc), and correctives_musc = d_musc - bellies -
   jiggle.
 
 1. Bellies, shape. Each individual muscle m (a closed slab: its top is a patch of the muscle layer, its bottom
-   sits on the bone side, synth.muscles) deforms by its own belly model. On its top, with u in [0, 1] the
+   sits on the bone side, synthetic.muscles) deforms by its own belly model. On its top, with u in [0, 1] the
    distance to the patch boundary over its largest value (0 at the edge, 1 mid-belly), t the tangent of the
    patch's long (principal) axis pointing to the belly's centre and xi in [0, 1] the distance along that
    axis from the centre: grow G = f [s(u) n + sat(TANGENTIAL_RATIO xi sin(pi u)) t], ring R = f r(u) n,
@@ -38,9 +38,9 @@ The parts (`PARTS`; truth store arrays part_NAME, (T, N, 3), the skin's share of
    LowerBack, Spine, Spine1), load the shot's load factor (light vs heavy round: the heavier round bulges
    more; not a function of pose); a_m = L tanh(w / L) with L the pattern's `safe_amplitude` (no pose and no
    load inverts a prism). At the bind pose theta = 0 and nothing moves.
-3. Sliding (synth.sliding): near each bending joint the fat is squeezed on the flexion side, thinned by the
+3. Sliding (synthetic.sliding): near each bending joint the fat is squeezed on the flexion side, thinned by the
    stretched skin on the convex side, and the skin slides there over the muscle towards the joint by the
-   fat's shear; its inward part saturates (c tanh) at synth.sliding.INWARD_LIMIT of the fat.
+   fat's shear; its inward part saturates (c tanh) at synthetic.sliding.INWARD_LIMIT of the fat.
 4. Correctives. Real flesh neither shrinks around a bent or twisted joint as LBS does (the candy wrapper)
    nor follows a joint only where a rigger's weights say. The flesh is posed by dual-quaternion skinning
    with flesh weights w' = the skinning weights diffused over the mesh (`flesh_diffusion_steps` steps of
@@ -52,10 +52,10 @@ The parts (`PARTS`; truth store arrays part_NAME, (T, N, 3), the skin's share of
    A function of pose only. An individual muscle moves with the flesh as a whole: each of its vertices, top
    and bottom, takes correctives_musc of its layer vertex (and the jiggle of step 5); where that stretches
    or squeezes the muscle it is incompressible: its top moves along the segment from the bottom vertex
-   under it by the one factor per frame that restores its volume (synth.muscles.keep_volume), so a stretched
+   under it by the one factor per frame that restores its volume (synthetic.muscles.keep_volume), so a stretched
    muscle thins. Its top then parts from the muscle layer by that much: the individual muscles are not the
    layer's field carried down.
-5. Jiggle (synth.jiggle): each vertex's soft tissue follows its bones through a damped spring driven by the
+5. Jiggle (synthetic.jiggle): each vertex's soft tissue follows its bones through a damped spring driven by the
    bones' acceleration, integrated causally over the shot's frames at 25 Hz (the state carried across time
    chunks), then canonical; the same at the skin and the muscle layer (the compartment wobbles as a whole),
    and at each vertex of a muscle that of its layer vertex; its inward part saturates at `JIGGLE_INWARD_LIMIT` x muscle thickness.
@@ -68,8 +68,8 @@ References and calibration. Bellies: the anthropometric arm girth flexed-and-ten
 by 2-4 cm in adults (ISAK protocol, Marfell-Jones et al. 2006, International Standards for Anthropometric
 Assessment), i.e. a mean radius gain of 3-6 mm, carried by the flexors on one side of the arm as a bump whose
 peak is ~3x its mean: BULGE_MM 15 for the biceps at load 1 (12 mm light, 18 mm heavy); the thigh, glutes and
-calf likewise. Sliding: synth.sliding (skin strain over the knee, Wessendorf & Newman 2012; skin-marker motion
-relative to the bone, the soft-tissue-artefact literature). Jiggle: synth.jiggle (soft-tissue vibration
+calf likewise. Sliding: synthetic.sliding (skin strain over the knee, Wessendorf & Newman 2012; skin-marker motion
+relative to the bone, the soft-tissue-artefact literature). Jiggle: synthetic.jiggle (soft-tissue vibration
 frequencies and damping, Wakeling & Nigg 2001). Correctives: `FLESH_DIFFUSION_LENGTH_M` is the one parameter
 set from the paper's LBS-vs-observed error at the markers (13.1 mm mean, 26.0 mm P90 on its real captures):
 it is fixed so that LBS of the bind markers under the mocap BVH misses the truth by about that much
@@ -92,7 +92,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from soma_cli.errors import InputError
-from soma_cli.synth.body import mirror_joint_name
+from soma_cli.synthetic.body import mirror_joint_name
 
 PARTS = ("bellies", "sliding", "correctives", "jiggle")
 """The truth's named parts (module docstring), in the order they are stored (truth arrays part_NAME)."""
@@ -162,13 +162,13 @@ class Tissue:
     (K, 3), ring (K, 3) on the muscle layer; grow (M, 3), ring (M, 3) on its own vertices; the first-order
     ring depth mu0); muscle_meshes: per muscle (rest vertices (M, 3), faces (G, 3)); drivers: per muscle the
     joint indices whose angles add up to theta and the full angle (rad); bulge: (n_muscles,) peak amplitude
-    (m); limits: (n_muscles,) the `safe_amplitude` of each (m); creases: synth.sliding.crease_geometry;
+    (m); limits: (n_muscles,) the `safe_amplitude` of each (m); creases: synthetic.sliding.crease_geometry;
     fat, muscle_thickness, normals: (N,), (N,), (N, 3) of the layers; muscle_offsets: (n_muscles + 1,) row
     ranges of each muscle in the concatenated muscle vertices; muscle_layer_vertex, muscle_depth (Nm,): the
     layer vertex above each muscle vertex and its depth (1 = muscle layer); thickness_pairs: per muscle
-    synth.muscles.thickness_pairs; skin_rest, muscle_rest (N, 3),
+    synthetic.muscles.thickness_pairs; skin_rest, muscle_rest (N, 3),
     muscles_rest (Nm, 3), weights and flesh_weights (N, J): the bind geometry, its skinning weights and the
-    diffused flesh weights of step 4; jiggle: synth.jiggle.JiggleParameters of the skin's vertices."""
+    diffused flesh weights of step 4; jiggle: synthetic.jiggle.JiggleParameters of the skin's vertices."""
 
     n_vertices: int
     n_joints: int
@@ -200,7 +200,7 @@ class TissueTruth:
     """Canonical displacements: d_musc, d_skin (T, N, 3) of the muscle layer and the skin, d_muscles
     (T, Nm, 3) of the individual muscles (concatenated; muscle k is rows muscle_offsets[k]:[k+1]),
     parts: name -> (T, N, 3) the skin's share of each part of `PARTS` (they sum to d_skin), activation
-    (T, n_muscles) the belly amplitudes a_m(t) in metres, jiggle_state: the synth.jiggle.JiggleState after the last frame (None without the jiggle)."""
+    (T, n_muscles) the belly amplitudes a_m(t) in metres, jiggle_state: the synthetic.jiggle.JiggleState after the last frame (None without the jiggle)."""
 
     d_musc: np.ndarray
     d_skin: np.ndarray
@@ -237,7 +237,7 @@ def belly_fields(muscle, layers, quality: np.ndarray, tangential_ratio: float = 
     mu0 that keeps the closed muscle's volume; quality: (N,) the layers' `prism_quality`."""
     from scipy.spatial import cKDTree
 
-    from soma_cli.synth.muscles import belly_on_muscle, boundary_edges, closed_volume
+    from soma_cli.synthetic.muscles import belly_on_muscle, boundary_edges, closed_volume
 
     faces = np.asarray(layers.faces, dtype=np.int64)
     patch_faces = faces[muscle.region_faces]
@@ -280,7 +280,7 @@ def belly_fields(muscle, layers, quality: np.ndarray, tangential_ratio: float = 
 def prism_quality(layers) -> np.ndarray:
     """Per layer vertex (N,): the smallest, over its faces, tetrahedron of the muscle -> bone prism divided
     by (area x smallest corner depth / 3) (1 for a straight prism, 0 for a flat one)."""
-    from soma_cli.synth.layers import tetra_volumes
+    from soma_cli.synthetic.layers import tetra_volumes
 
     faces = np.asarray(layers.faces, dtype=np.int64)
     tets = tetra_volumes(layers.muscle, layers.bone, faces).min(axis=1)
@@ -306,10 +306,10 @@ def saturate_inward(d: np.ndarray, normals: np.ndarray, limit: np.ndarray) -> np
 def safe_amplitude(pattern, layers, search: float) -> float:
     """SAFETY x the largest amplitude a (m, searched in [0, `search`] by bisection) at which a P (one muscle's
     belly pattern = (region, (K, 3))) inverts no prism around the patch, skin -> muscle (with the skin
-    squeezed by synth.sliding's inward limit of the fat everywhere, the worst crease) nor muscle -> bone; inf
+    squeezed by synthetic.sliding's inward limit of the fat everywhere, the worst crease) nor muscle -> bone; inf
     when even `search` is safe. Patches of different muscles share no face, so the limits hold together."""
-    from soma_cli.synth import sliding
-    from soma_cli.synth.layers import tetra_volumes
+    from soma_cli.synthetic import sliding
+    from soma_cli.synthetic.layers import tetra_volumes
 
     region, unit = pattern
     faces = np.asarray(layers.faces, dtype=np.int64)
@@ -335,10 +335,10 @@ def safe_amplitude(pattern, layers, search: float) -> float:
 
 
 def build_tissue(body, layers, muscles, parameters: TissueParameters | None = None) -> Tissue:
-    """Precompute the fields of `true_displacements` for one subject: body (synth.body.Body), layers
-    (synth.layers.Layers), muscles (list of synth.muscles.Muscle)."""
-    from soma_cli.synth import jiggle, sliding
-    from soma_cli.synth.muscles import thickness_pairs
+    """Precompute the fields of `true_displacements` for one subject: body (synthetic.body.Body), layers
+    (synthetic.layers.Layers), muscles (list of synthetic.muscles.Muscle)."""
+    from soma_cli.synthetic import jiggle, sliding
+    from soma_cli.synthetic.muscles import thickness_pairs
 
     parameters = TissueParameters() if parameters is None else parameters
     names = tuple(m.name for m in muscles)
@@ -437,7 +437,7 @@ def true_displacements(tissue: Tissue, local_rotations, load=1.0, transforms=Non
     and sliding only, a function of the rotations). jiggle_state: the state after the frame before these
     (TissueTruth.jiggle_state of the previous time chunk; None: the subject at rest before the first frame);
     fps: the frame rate. Memory is ~8 x T x N x 3 floats: call it on time chunks for long shots."""
-    from soma_cli.synth import sliding
+    from soma_cli.synthetic import sliding
 
     rotations = np.asarray(local_rotations, dtype=np.float64)
     if rotations.ndim != 4 or rotations.shape[1:] != (tissue.n_joints, 3, 3):
@@ -482,7 +482,7 @@ def true_displacements(tissue: Tissue, local_rotations, load=1.0, transforms=Non
     wobble = np.zeros((n_frames, n, 3))
     state = None
     if transforms is not None:
-        from soma_cli.synth.jiggle import jiggle_canonical
+        from soma_cli.synthetic.jiggle import jiggle_canonical
 
         wobble, state = jiggle_canonical(tissue.skin_rest, np.argmax(tissue.weights, axis=1), transforms,
                                          tissue.jiggle, 1.0 / fps, jiggle_state)
@@ -491,7 +491,7 @@ def true_displacements(tissue: Tissue, local_rotations, load=1.0, transforms=Non
 
     # each muscle is incompressible: where the flesh's motion stretches or squeezes it, or its patch is too
     # coarse for the ring to take back the belly's volume, it thins or thickens
-    from soma_cli.synth.muscles import keep_volume
+    from soma_cli.synthetic.muscles import keep_volume
 
     for k, (vertices, faces) in enumerate(tissue.muscle_meshes):
         rows = slice(tissue.muscle_offsets[k], tissue.muscle_offsets[k + 1])

@@ -3,7 +3,7 @@
 
 Every vertex moves inward along one direction field n (unit, outward): the area-weighted vertex normals
 smoothed `NORMAL_SMOOTHING_STEPS` times, then turned where needed until each sees all faces around its
-vertex from the front (synth.body.kernel_directions; needed in creases):
+vertex from the front (synthetic.body.kernel_directions; needed in creases):
     muscle = skin - fat * n,    bone = skin - (fat + muscle_thickness) * n,
 so the three layers of a vertex lie on one straight segment and the prisms skin->muscle and muscle->bone are
 extrusions of the same triangles. How the two thickness fields (N,) are made (numbered as in the code):
@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from soma_cli.errors import ComputeError
-from soma_cli.synth.body import mirror_joint_name
+from soma_cli.synthetic.body import mirror_joint_name
 
 FAT_MM: dict[str, tuple[float, float]] = {
     "Hips": (16.0, 22.0), "LHipJoint": (18.0, 24.0), "LeftUpLeg": (14.0, 14.0), "LeftLeg": (4.0, 7.0),
@@ -116,7 +116,7 @@ def smoothed_normals(vertices: np.ndarray, faces: np.ndarray, mean_of_neighbours
 def local_thickness(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """Distance (N,) from each vertex along -normal to the body's other side (a ray cast into the closed
     skin; a ray that escapes, which a closed surface only allows for grazing starts, counts as 0)."""
-    from soma_cli.synth.body import cast_rays, raycasting_scene
+    from soma_cli.synthetic.body import cast_rays, raycasting_scene
 
     start = 1e-5
     t_hit = cast_rays(raycasting_scene(vertices, faces), vertices - start * normals, -normals) + start
@@ -162,7 +162,7 @@ def layer_crossings(inner: np.ndarray, faces: np.ndarray, outer: np.ndarray | No
     the other, so an empty result over all edges means `inner` neither intersects itself nor `outer`."""
     from soma_cli.geometry.mesh_ops import unique_edges
     from soma_cli.runtime.imports import import_open3d
-    from soma_cli.synth.body import raycasting_scene
+    from soma_cli.synthetic.body import raycasting_scene
 
     o3d = import_open3d()
     faces = np.asarray(faces, dtype=np.int64)
@@ -209,7 +209,7 @@ def make_layers(skin: np.ndarray, faces: np.ndarray, weights: np.ndarray, joint_
 
     skin: (N, 3) bind-pose vertices (metres, +Z front); faces: (F, 3) a closed surface, counter-clockwise
     from outside; weights: (N, J) skin weights; joint_names: the J joint names (CMU). Returns `Layers`."""
-    from soma_cli.synth.body import kernel_directions, neighbour_mean
+    from soma_cli.synthetic.body import kernel_directions, neighbour_mean
 
     skin = np.asarray(skin, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)

@@ -1,15 +1,15 @@
 """The shots of a large subject (the paper preset: 120 cameras, 9,240 landmarks), in bounded memory.
 
-synth.subject's ordinary path keeps every shot's per-camera arrays until the truth store is written; at
+synthetic.subject's ordinary path keeps every shot's per-camera arrays until the truth store is written; at
 the paper's size one shot's true 2D corners alone are 1.4 GB (162 frames x 120 cameras x 9,240
 landmarks x 2 float32), the protocol's 29 GB. Here (`write_chunked_shots`, used by presets with
 `chunked=True`) each shot is one worker task:
 
-1. its true and mocap motions and its truth without the per-camera part (synth.subject.pose_truth with
+1. its true and mocap motions and its truth without the per-camera part (synthetic.subject.pose_truth with
    with_views=False, the whole shot at once: the jiggle is causal);
-2. the views of `VIEW_CHUNK_FRAMES` frames at a time (synth.views.landmark_views: visibility, true 2D
+2. the views of `VIEW_CHUNK_FRAMES` frames at a time (synthetic.views.landmark_views: visibility, true 2D
    corners, marker side and angle, the same answers as pose_truth's), turned into detections at once
-   (synth.detection_model) and dropped: shots/NAME/detections.zarr, written by the worker;
+   (synthetic.detection_model) and dropped: shots/NAME/detections.zarr, written by the worker;
 3. the rest (landmarks, residuals, visibility, motion, displacements) goes back to the main process,
    which writes it into the truth store at the shot's frames as shots finish.
 
@@ -35,9 +35,9 @@ def _shot_task(task):
     """Worker: one shot's motions, truth and detections (module docstring, steps 1-2) -> (true motion,
     (seen rotations, seen root), dict of the shot's truth arrays in float32, plus "posed" when asked)."""
     from soma_cli.formats.suit import DICTIONARY_SIZES
-    from soma_cli.synth.detection_model import detections_from_truth
-    from soma_cli.synth.motions import FPS, make_motion, mocap_pose_error
-    from soma_cli.synth.views import shot_views
+    from soma_cli.synthetic.detection_model import detections_from_truth
+    from soma_cli.synthetic.motions import FPS, make_motion, mocap_pose_error
+    from soma_cli.synthetic.views import shot_views
 
     (exercise, load, duration_s, shot_seed, body, tissue, faces, corner_face, corner_bary, rig, suit,
      detections_path, detections_seed, inputs, want_posed, pose_truth, detections_attrs) = task
@@ -77,9 +77,9 @@ def _shot_task(task):
 
 
 def write_detection_columns(path: Path, columns: list, suit, rig, n_frames: int, *, inputs, attrs: dict) -> int:
-    """A detections store (the layout soma detect writes) from detection columns of synth.detection_model
+    """A detections store (the layout soma detect writes) from detection columns of synthetic.detection_model
     gathered chunk by chunk: columns, a list of (camera, frame, marker_id, corners, quality) with frames
-    already counted from the shot's start; attrs: the store's (synth.subject's detections attributes).
+    already counted from the shot's start; attrs: the store's (synthetic.subject's detections attributes).
     -> number of detections."""
     from soma_cli.capture.detection import frame_offsets, id_to_marker_table, row_order
     from soma_cli.formats.store import create_store
@@ -114,14 +114,14 @@ def write_chunked_shots(out: Path, preset, *, body, tissue, faces, corner_face, 
                         ) -> tuple[list[dict], list[tuple], dict]:
     """Every shot of `preset` (module docstring): shots/NAME/{motion.bvh, detections.zarr},
     truth/motions/NAME.bvh and truth/truth.zarr. Returns (the shots' subject.json entries, the render tasks
-    of synth.subject's step 8 when `render`, the first shot's arrays for the contact sheet (synth.subject's
+    of synthetic.subject's step 8 when `render`, the first shot's arrays for the contact sheet (synthetic.subject's
     `arrays` layout: lists of one shot's "d_skin", "visible", "pose6d", "root")). pose_truth,
-    detections_attrs, load_factors: synth.subject's (given, not imported: synth.subject calls this module)."""
+    detections_attrs, load_factors: synthetic.subject's (given, not imported: synthetic.subject calls this module)."""
     from soma_cli.body.rotations import matrix_to_rot6d
     from soma_cli.formats import bvh as bvh_format
     from soma_cli.formats.store import create_store
     from soma_cli.runtime.parallel import run_tasks
-    from soma_cli.synth.motions import FPS, PROTOCOL, SPLIT
+    from soma_cli.synthetic.motions import FPS, PROTOCOL, SPLIT
 
     protocol = {s.name: s for s in PROTOCOL}
     names = list(preset.shots)
@@ -197,9 +197,9 @@ def write_chunked_shots(out: Path, preset, *, body, tissue, faces, corner_face, 
 
 
 def _write_part_sizes(writer, arrays: dict, corner_face, corner_bary, faces) -> None:
-    """The truth's named parts' sizes (attrs "parts", as synth.subject writes them), read back one part at a
-    time, when the tissue model has named parts (synth.tissue.part_sizes)."""
-    from soma_cli.synth import tissue as tissue_model
+    """The truth's named parts' sizes (attrs "parts", as synthetic.subject writes them), read back one part at a
+    time, when the tissue model has named parts (synthetic.tissue.part_sizes)."""
+    from soma_cli.synthetic import tissue as tissue_model
 
     names = [key[len("part_"):] for key in arrays if key.startswith("part_")]
     if not names or not hasattr(tissue_model, "part_sizes"):

@@ -1,5 +1,5 @@
 """Secondary motion of the synthetic subject's soft tissue: the jiggle of soft regions after fast movements
-(synth.tissue's part "jiggle").
+(synthetic.tissue's part "jiggle").
 
 Each skin vertex carries a wobbling mass of soft tissue (muscle and fat between the bone and the skin) that
 follows the bone through a damped spring (the wobbling-mass models of soft-tissue compartments). With p(t) the

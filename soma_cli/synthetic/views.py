@@ -1,13 +1,13 @@
 """What every camera of a large rig sees of the landmarks, frame by frame, projecting each point once.
 
-`synth.subject.pose_truth` answers the same questions (visibility, true 2D corners, marker side and view
+`synthetic.subject.pose_truth` answers the same questions (visibility, true 2D corners, marker side and view
 angle) with three full projections of every landmark into every camera. For the paper's studio (120
 zoomed cameras, 9,240 landmarks) that is ~2.4 s a frame, 2 hours for the protocol; here (`landmark_views`)
 a camera's full lens model runs only on the points near its image (the rest fall outside its field of
 view by the pinhole model with a margin the studio's mild distortion never crosses), and the corners,
 sides and angles come from that one projection: ~0.2 s a frame (benchmarks/synth_paper.py).
 
-The answers are those of pose_truth (synth.subject, steps 7 and the detection-model inputs): a landmark is
+The answers are those of pose_truth (synthetic.subject, steps 7 and the detection-model inputs): a landmark is
 visible in a camera when its distorted pixel lies inside the image, it is in front of the camera, its skin
 face does not turn away from the camera by more than BACK_FACING_COSINE, and the ray from the camera
 centre reaches it before any other part of the posed skin (VISIBILITY_TOLERANCE_M).
@@ -19,7 +19,7 @@ import numpy as np
 
 FIELD_MARGIN = 0.15
 """Pinhole pre-cull: points whose undistorted pixel lies more than this fraction of the image size outside
-the image are not projected through the lens model. The studio's lenses (synth.studio: |k1| <= 0.1,
+the image are not projected through the lens model. The studio's lenses (synthetic.studio: |k1| <= 0.1,
 |k2| <= 0.02, checked monotonic) move a pixel by less than 3% of the image at its corners."""
 
 

@@ -1,4 +1,4 @@
-"""The skin and its fat sliding over the muscle layer (synth.tissue's part "sliding"): the skin's own motion
+"""The skin and its fat sliding over the muscle layer (synthetic.tissue's part "sliding"): the skin's own motion
 relative to the muscle layer beneath it, canonical space, metres.
 
 Around a bending joint the skin does what the muscle layer does not: on the flexion side the fat is squeezed
@@ -14,7 +14,7 @@ c = the part of R e - e across e (unit), facing f = n.c:
    exp(-(x/(2w))^2) max(0, -f): the fat under the skin shears, the skin moving by its shear strain times its
    thickness (so a thick fat layer lets the skin slide further), over twice the crease's width.
 Overlapping creases add up, the squeeze to at most FAT_COMPRESSION of the fat and the slide to at most
-SHEAR_STRAIN of it; the three add up; their inward part is saturated at `INWARD_LIMIT` of the fat by the caller (synth.tissue),
+SHEAR_STRAIN of it; the three add up; their inward part is saturated at `INWARD_LIMIT` of the fat by the caller (synthetic.tissue),
 so the skin never reaches the muscle layer.
 
 References. Skin strain over the knee during flexion reaches 30-40 % (Wessendorf & Newman 2012, IEEE Trans.
@@ -23,7 +23,7 @@ Skin markers move relative to the bone by up to 18.5 mm on the thigh and 8 mm on
 knee flexion, most of it along the segment (Lahkar et al. 2021, medRxiv 10.1101/2021.02.15.21251415, biplanar
 X-ray; the soft-tissue-artefact literature: Cappozzo et al. 1996, Clin. Biomech. 11: 90-100; Akbarshahi et al.
 2010, J. Biomech. 43: 1292-1301, up to 29 mm RMS near the knee): the muscle bellies and flesh correctives of
-synth.tissue carry most of that, and the skin's own sliding over the muscle is sized by the fat's shear,
+synthetic.tissue carry most of that, and the skin's own sliding over the muscle is sized by the fat's shear,
 SHEAR_STRAIN = 0.25 (a shear angle of 14 degrees at full flexion): 3.5 mm where the thigh's fat is 14 mm, 6 mm
 over the hips' 24 mm, 1.2 mm over the forearm's 5 mm. It is the largest shear the template's discrete fat prisms
 take (each split into three tetrahedra, as the model's volume prior splits them) with every joint bent 150
@@ -41,7 +41,7 @@ STRETCH_THINNING = 0.26
 SHEAR_STRAIN = 0.25
 """Tangential skin motion at full flexion per unit fat thickness (step 3)."""
 INWARD_LIMIT = 0.45
-"""The sliding part's inward normal part saturates (tanh) at this fraction of the fat (synth.tissue)."""
+"""The sliding part's inward normal part saturates (tanh) at this fraction of the fat (synthetic.tissue)."""
 
 CREASE_JOINTS: dict[str, tuple[str, float]] = {
     "LeftForeArm": ("LeftHand", 0.04), "LeftLeg": ("LeftFoot", 0.06), "LeftUpLeg": ("LeftLeg", 0.07),
@@ -60,7 +60,7 @@ def crease_geometry(body, skin: np.ndarray, normals: np.ndarray, full_angle_rad:
     """Per crease joint (left and right): (joint index, bone direction e (3,), full angle (rad), vertices (C,),
     along-bone distance (C,), width (m), normals (C, 3), slide tangents (C, 3)) for the skin vertices near it.
     full_angle_rad: left joint name -> full angle."""
-    from soma_cli.synth.body import mirror_joint_name
+    from soma_cli.synthetic.body import mirror_joint_name
 
     out = []
     positions = body.joint_positions

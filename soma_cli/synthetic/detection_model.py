@@ -6,7 +6,7 @@ stages after detection. The model, per frame, camera and suit marker:
 1. Candidate: all four corners visible in the camera (the truth's per-camera visibility: in the image, in
    front, not occluded).
 2. Detectable: the projected black side s (px, mean of the four edges) is at least the size ArUco needs at the
-   marker's view angle a (synth.studio.required_marker_side_px: 16 px up to 30 deg, 20 px at 45 deg, 32 px at
+   marker's view angle a (synthetic.studio.required_marker_side_px: 16 px up to 30 deg, 20 px at 45 deg, 32 px at
    60 deg, none beyond 60 deg), measured on the rendered videos (DESIGN.md, "Detectability is physics").
 3. Missed at random with probability `miss_rate` (default 3%: blur, lighting, partial shadows).
 4. Corners: the true distorted pixel positions plus Gaussian noise of `corner_noise_px` per coordinate
@@ -32,7 +32,7 @@ def detections_from_truth(corners2d: np.ndarray, side_px: np.ndarray, angle_deg:
     """corners2d (T, C, 4M, 2) true pixels, NaN where not visible; side_px, angle_deg (T, C, M);
     marker_ids (M,) dictionary id of each suit marker -> columns (camera (D,), frame (D,), marker_id (D,),
     corners (D, 4, 2) float32, quality (D, 4) float32) of the detections (module docstring)."""
-    from soma_cli.synth.studio import required_marker_side_px
+    from soma_cli.synthetic.studio import required_marker_side_px
 
     T, C, L, _ = corners2d.shape
     M = L // 4
