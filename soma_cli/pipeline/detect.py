@@ -19,7 +19,6 @@ from soma_cli.runtime import log
 
 DEFAULT_TASK_FRAMES = 50
 DEFAULT_CORNER_REFINEMENT = "edges"
-ROW_CHUNK = 1 << 16
 ASSEMBLY_BLOCK_FRAMES = 1024  # frames of one camera gap-filled and written at a time
 _PACKED_COLUMNS = 14  # frame, id, 8 corner coordinates, 4 qualities: one staged detection
 
@@ -265,7 +264,6 @@ def _detect_videos(camera_inputs, rig_cameras, full_rig, calibration, out, *, fo
         decoded = np.zeros((len(sources), n_frames), dtype=bool)
         for index, task in enumerate(tasks):
             decoded[task["camera"], task["start"]:task["stop"]] = staging[f"{index:06d}_decoded"][...]
-        writer.write("decoded", decoded, chunks=(1, max(n_frames, 1)))
         summary = _assemble(writer, tasks, staging, decoded, table, suit, n_frames, max_gap, len(sources))
         del writer.group["task_done"]
         del writer.group["staging"]
@@ -290,35 +288,25 @@ def _suit_record(suit) -> dict:
 
 
 def _assemble(writer, tasks, staging, decoded, table, suit, n_frames, max_gap, n_cameras) -> dict:
-    """Write camera, frame, marker, marker_id, corners, quality, filled and offsets from the staged tasks.
+    """The store's rows (formats.detections) and `decoded` from the staged tasks.
 
     Camera by camera, in blocks of >= ASSEMBLY_BLOCK_FRAMES frames (memory bounded by a block's rows):
-    each block is gap-filled with max_gap frames of context on both sides (`fill_gaps_halo`), sorted
-    (`row_order`) and appended.
+    each block is gap-filled with max_gap frames of context on both sides and appended.
     """
     import numpy as np
 
-    from soma_cli.capture.detection import fill_marker_gaps, row_order
+    from soma_cli.capture.detection import fill_marker_gaps
+    from soma_cli.formats.detections import DetectionRows
 
-    columns = {
-        "camera": writer.create_array("camera", (0,), chunks=(ROW_CHUNK,)),
-        "frame": writer.create_array("frame", (0,), chunks=(ROW_CHUNK,)),
-        "marker": writer.create_array("marker", (0,), chunks=(ROW_CHUNK,)),
-        "marker_id": writer.create_array("marker_id", (0,), chunks=(ROW_CHUNK,)),
-        "corners": writer.create_array("corners", (0, 4, 2), chunks=(ROW_CHUNK, 4, 2)),
-        "quality": writer.create_array("quality", (0, 4), chunks=(ROW_CHUNK, 4)),
-        "filled": writer.create_array("filled", (0,), chunks=(ROW_CHUNK,), fill_value=False),
-    }
-    offsets = np.zeros((n_cameras, n_frames + 1), dtype=np.int64)
+    rows = DetectionRows(writer, n_cameras, n_frames)
     marker_ids = np.arange(table.size) if suit is None else np.asarray(suit.ids)
-    total, n_filled = 0, 0
+    n_filled = 0
     seen = np.zeros(0, dtype=np.int64)
     corrupt = []
     for camera in range(n_cameras):
         own = [i for i, t in enumerate(tasks) if t["camera"] == camera]
         end = max((tasks[i]["stop"] for i in own), default=0)
         corrupt.append(int(np.count_nonzero(~decoded[camera, :end])))
-        per_frame = np.zeros(n_frames, dtype=np.int64)
         block = max(ASSEMBLY_BLOCK_FRAMES, max((tasks[i]["stop"] - tasks[i]["start"] for i in own), default=1))
         for first in range(0, end, block):
             last = min(first + block, end)
@@ -340,18 +328,10 @@ def _assemble(writer, tasks, staging, decoded, table, suit, n_frames, max_gap, n
             corners = np.concatenate([corners[mine], extra.corners[new]])
             quality = np.concatenate([quality[mine], extra.quality[new]])
             filled = np.concatenate([np.zeros(np.count_nonzero(mine), bool), np.ones(np.count_nonzero(new), bool)])
-            camera_column = np.full(frame.size, camera, dtype=np.int64)
-            order = row_order(camera_column, frame, filled, ids, corners)
-            values = {"camera": camera_column, "frame": frame, "marker": marker, "marker_id": ids,
-                      "corners": corners, "quality": quality, "filled": filled}
-            for name, array in columns.items():
-                array.append(np.asarray(values[name][order], dtype=array.dtype))
-            per_frame += np.bincount(frame, minlength=n_frames)
+            rows.append(np.full(frame.size, camera, dtype=np.int64), frame, marker, ids, corners, quality, filled)
             n_filled += int(np.count_nonzero(new))
             seen = np.union1d(seen, np.unique(marker[marker >= 0]))
-        offsets[camera] = total + np.concatenate([[0], np.cumsum(per_frame)])
-        total = int(offsets[camera, -1])
-    writer.write("offsets", offsets, chunks=(1, n_frames + 1))
+    total = rows.finish(decoded)
     return {"detections": total, "filled": n_filled, "markers": int(seen.size), "corrupt_per_camera": corrupt}
 
 
@@ -403,9 +383,9 @@ def _import_openpose(camera_inputs, rig_cameras, full_rig, calibration, out, for
     import numpy as np
 
     from soma_cli.capture.camera_model import CameraRig
-    from soma_cli.capture.detection import row_order
     from soma_cli.formats import openpose as openpose_format
     from soma_cli.formats.cameras import cameras_to_json_dict
+    from soma_cli.formats.detections import write_detections
     from soma_cli.formats.store import create_store
 
     streams = [openpose_format.read_openpose_folder(path) for _name, path in camera_inputs]
@@ -427,14 +407,6 @@ def _import_openpose(camera_inputs, rig_cameras, full_rig, calibration, out, for
         decoded[camera, stream.frame_numbers - first] = True
         parts.append((np.full(frame.size, camera), frame, group, corners, quality))
     camera_column, frame, group, corners, quality = (np.concatenate(column) for column in zip(*parts))
-    filled = np.zeros(frame.size, dtype=bool)
-    order = row_order(camera_column, frame, filled, group, corners)
-    offsets = np.zeros((len(streams), n_frames + 1), dtype=np.int64)
-    base = 0
-    for camera in range(len(streams)):
-        per_frame = np.bincount(frame[camera_column == camera], minlength=n_frames)
-        offsets[camera] = base + np.concatenate([[0], np.cumsum(per_frame)])
-        base += int(per_frame.sum())
     attrs = {
         "cameras": [c.name for c in rig_cameras], "image_sizes": [[c.width, c.height] for c in rig_cameras],
         "fps": rate, "n_frames": n_frames, "dictionary": "openpose", "calibration": cameras_to_json_dict(rig),
@@ -443,16 +415,9 @@ def _import_openpose(camera_inputs, rig_cameras, full_rig, calibration, out, for
     }
     inputs = [p for _n, p in camera_inputs] + [calibration]
     with create_store(out, "detections", force=force, inputs=inputs, attrs=attrs) as writer:
-        chunk = (min(max(frame.size, 1), ROW_CHUNK),)
-        writer.write("camera", camera_column[order], chunks=chunk)
-        writer.write("frame", frame[order], chunks=chunk)
-        writer.write("marker", group[order], chunks=chunk)
-        writer.write("marker_id", group[order], chunks=chunk)
-        writer.write("corners", corners[order], chunks=chunk + (4, 2))
-        writer.write("quality", quality[order], chunks=chunk + (4,))
-        writer.write("filled", filled, chunks=chunk)
-        writer.write("offsets", offsets, chunks=(1, n_frames + 1))
-        writer.write("decoded", decoded, chunks=(1, n_frames))
+        # a keypoint group (4 keypoints of one person) is both the row's marker and its id
+        write_detections(writer, len(streams), n_frames, camera=camera_column, frame=frame, marker=group,
+                         marker_id=group, corners=corners, quality=quality, decoded=decoded)
     found = int(np.isfinite(corners).all(axis=-1).sum())
     log.info(f"{out}: {found} keypoints of {n_keypoints} per person in {n_frames} frames of {len(streams)} cameras")
     return {"kind": "detections", "path": str(out), "cameras": len(streams), "frames": n_frames,

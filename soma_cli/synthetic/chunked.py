@@ -77,11 +77,12 @@ def _shot_task(task):
 
 
 def write_detection_columns(path: Path, columns: list, suit, rig, n_frames: int, *, inputs, attrs: dict) -> int:
-    """A detections store (the layout soma detect writes) from detection columns of synthetic.detection_model
+    """A detections store (formats.detections' layout) from detection columns of synthetic.detection_model
     gathered chunk by chunk: columns, a list of (camera, frame, marker_id, corners, quality) with frames
     already counted from the shot's start; attrs: the store's (synthetic.subject's detections attributes).
     -> number of detections."""
-    from soma_cli.capture.detection import frame_offsets, id_to_marker_table, row_order
+    from soma_cli.capture.detection import id_to_marker_table
+    from soma_cli.formats.detections import write_detections
     from soma_cli.formats.store import create_store
     from soma_cli.formats.suit import DICTIONARY_SIZES
 
@@ -90,22 +91,10 @@ def write_detection_columns(path: Path, columns: list, suit, rig, n_frames: int,
     if camera is None:
         camera = frame = ids = np.zeros(0, np.int64)
         corners, quality = np.zeros((0, 4, 2), np.float32), np.zeros((0, 4), np.float32)
-    n_ids = DICTIONARY_SIZES[suit.dictionary]
-    marker = id_to_marker_table(n_ids, suit.ids)[ids]
-    filled = np.zeros(len(frame), dtype=bool)
-    order = row_order(camera, frame, filled, ids, corners)
-    C = len(rig)
+    marker = id_to_marker_table(DICTIONARY_SIZES[suit.dictionary], suit.ids)[ids]
     with create_store(path, "detections", force=True, inputs=inputs, attrs=attrs) as w:
-        chunk = (max(1, min(len(order), 65536)),)
-        w.write("camera", camera[order], chunks=chunk)
-        w.write("frame", frame[order], chunks=chunk)
-        w.write("marker", marker[order], chunks=chunk)
-        w.write("marker_id", ids[order], chunks=chunk)
-        w.write("corners", corners[order], chunks=chunk + (4, 2))
-        w.write("quality", quality[order], chunks=chunk + (4,))
-        w.write("filled", filled, chunks=chunk)
-        w.write("offsets", frame_offsets(camera[order], frame[order], C, n_frames), chunks=(1, n_frames + 1))
-    return int(len(order))
+        return write_detections(w, len(rig), n_frames, camera=camera, frame=frame, marker=marker, marker_id=ids,
+                                corners=corners, quality=quality)
 
 
 def write_chunked_shots(out: Path, preset, *, body, tissue, faces, corner_face, corner_bary, rig, suit, skeleton,
@@ -126,7 +115,7 @@ def write_chunked_shots(out: Path, preset, *, body, tissue, faces, corner_face, 
     protocol = {s.name: s for s in PROTOCOL}
     names = list(preset.shots)
     T = int(round(float(preset.duration_s) * FPS))
-    C, L, J, N = len(rig), 4 * len(suit.ids), skeleton.n_joints, len(body.vertices)
+    C, L, J = len(rig), 4 * len(suit.ids), skeleton.n_joints
     offsets = np.arange(len(names) + 1, dtype=np.int64) * T
     cameras_json = out / "cameras.json"
     tasks = []
