@@ -420,3 +420,20 @@ def _mean_reprojection_error(detections, points):
     with np.errstate(invalid="ignore"):
         mean = np.where(seen, errors, 0.0).sum(axis=0) / seen.sum(axis=0)
     return np.where(np.all(np.isfinite(points.reshape(-1, 3)), axis=1), mean, np.inf).reshape(n_frames, n_landmarks)
+
+
+def test_task_frames_and_resume_leave_the_store_as_it_is(capture, triangulated, tmp_path):
+    """Tasks of 3 chunks of 5 frames give the store of one chunk per task; a run stopped after 2 of its 10
+    tasks and resumed gives the uninterrupted run's store and manifest, and --resume with another --gate
+    starts afresh."""
+    from resume_checks import assert_same_store, check_resume
+
+    base = ["triangulate", capture["detections"], "--canonical", capture["canonical"], "--chunk-frames", "5",
+            "--workers", "1"]
+    one, grouped = tmp_path / "one.tracks.zarr", tmp_path / "grouped.tracks.zarr"
+    expected = manifest(run_soma(*base, "-o", one))
+    manifest(run_soma(*base, "--task-frames", "12", "-o", grouped))
+    assert_same_store(one, grouped, "tracks", ignored=("created_by", "soma_fingerprint"))  # the run's identity
+    np.testing.assert_array_equal(open_store(one, "tracks").read("points"), triangulated[1].read("points"))
+    check_resume(base, tmp_path / "resumed.tracks.zarr", tasks=2, kind="tracks", changed_args=["--gate", "5"],
+                 reference=(one, expected))

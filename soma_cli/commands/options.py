@@ -116,6 +116,14 @@ def task_frames_option(help: str | None = None, default: int | None = None, land
     return typer.Option(default, "--task-frames", metavar="N", min=1, show_default=default is not None, help=help)
 
 
+def resume_option(help: str = "Continue an unfinished run with the same inputs and options (interrupted, killed, "
+                               "or failed while running with --resume): finished tasks are not redone and the "
+                               "store is the same as an uninterrupted run's; with other inputs or options the "
+                               "run starts afresh."):
+    """`--resume`: keep an interrupted run's partial output and continue it (formats.store.TaskLog)."""
+    return typer.Option(False, "--resume", help=help)
+
+
 def inverted_option(help: str = "The markers are printed white on black."):
     """`--inverted`: white markers on black."""
     return typer.Option(False, "--inverted", help=help)

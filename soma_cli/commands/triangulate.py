@@ -7,7 +7,8 @@ from typing import Optional
 
 import typer
 
-from soma_cli.commands.options import force_option, out_option, scheduler_option, workers_option
+from soma_cli.commands.options import (chunk_frames_option, force_option, out_option, resume_option, scheduler_option,
+                                       task_frames_option, workers_option)
 from soma_cli.pipeline.triangulate import (
     DEFAULT_CHUNK_FRAMES,
     DEFAULT_GATE_PX,
@@ -22,6 +23,7 @@ def triangulate(
         show_default=False),
     out: Optional[Path] = out_option(None, "Output tracks store. Default: the input's name with .tracks.zarr (shot.detections.zarr -> shot.tracks.zarr)."),
     force: bool = force_option('Replace the output if it exists.'),
+    resume: bool = resume_option(),
     cameras: Optional[Path] = typer.Option(
         None, "--cameras", metavar="FILE",
         help="Triangulate with this calibration (any format soma reads; cameras matched by name) instead of "
@@ -50,10 +52,13 @@ def triangulate(
         None, "--min-score", metavar="Q",
         help="Do not use views whose quality is below Q (0..1; Pose2Sim's likelihood threshold is 0.3). "
              "Views of unknown quality are used.", show_default=False),
-    chunk_frames: int = typer.Option(
-        DEFAULT_CHUNK_FRAMES, "--chunk-frames", metavar="N", help="Frames per time chunk (memory and parallel work unit)."),
-    workers: Optional[int] = workers_option("time chunks"),
-    scheduler: Optional[str] = scheduler_option("time chunks", "the detections store"),
+    chunk_frames: int = chunk_frames_option(
+        DEFAULT_CHUNK_FRAMES, "Frames triangulated at a time (what is in memory) and the output's zarr chunk."),
+    task_frames: Optional[int] = task_frames_option(
+        "Frames per parallel task (and unit of --resume), rounded up to whole --chunk-frames chunks. Default: "
+        "one chunk. The store does not depend on it."),
+    workers: Optional[int] = workers_option("tasks"),
+    scheduler: Optional[str] = scheduler_option("tasks", "the detections store"),
 ) -> None:
     """Triangulate every camera's 2D marker detections into 3D landmark tracks.
 
@@ -102,12 +107,14 @@ def triangulate(
     whatever their size. Without `--canonical` nothing tells the copies apart: their detections
     are not used, and a warning says how many.
 
-    Time chunks. The capture is processed `--chunk-frames` frames at a time (default 64): only the
-    detections of the chunks being worked on are in memory, and inside a chunk the triangulation works
-    on blocks of about two million camera-point slots. Chunks are independent: they run in parallel
-    on `--workers` local processes, or on a Dask cluster (`--scheduler`), and every point is
-    triangulated from its own views, so the result does not depend on the chunk size or the number
-    of workers. One exception: a point seen by more than 8 cameras whose views disagree draws its
+    Time chunks and tasks. The capture is processed `--chunk-frames` frames at a time (default 64): only
+    the detections of the chunks being worked on are in memory, and inside a chunk the triangulation
+    works on blocks of about two million camera-point slots. Chunks are grouped into tasks of
+    `--task-frames` frames (default: one chunk each), which run in parallel on `--workers` local
+    processes, or on a Dask cluster (`--scheduler`); every point is triangulated from its own views, so
+    the result does not depend on the chunk size, the task size or the number of workers. An
+    interrupted run with `--resume` is continued by the same command with `--resume`: its finished tasks
+    are not redone. One exception: a point seen by more than 8 cameras whose views disagree draws its
     hypotheses from a random subset of 8 of them, seeded per batch of points, so it can come out
     differently with other chunks.
 
@@ -126,4 +133,5 @@ def triangulate(
     emit(**triangulate_detections(detections, out=out, force=force, cameras=cameras, canonical=canonical,
                                   undistort=undistort, gate=gate, min_views=min_views,
                                   refine_iterations=refine_iterations, weighted=weighted, min_score=min_score,
-                                  chunk_frames=chunk_frames, workers=workers, scheduler=scheduler))
+                                  chunk_frames=chunk_frames, task_frames=task_frames, workers=workers,
+                                  scheduler=scheduler, resume=resume))

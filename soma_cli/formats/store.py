@@ -408,7 +408,13 @@ class StoreWriter:
                                  data=data)
 
     # -- finishing ---------------------------------------------------------------------------------
+    def task_log(self, n_tasks: int) -> "TaskLog":
+        """The record of this run's finished tasks (TaskLog): when resuming, those of the run it continues."""
+        return TaskLog(self, n_tasks)
+
     def commit(self) -> None:
+        if TASK_LOG in self.group:  # the finished-task records are the run's, not the store's
+            del self.group[TASK_LOG]
         validate(self.group, self.kind, self.partial, complete_check=False)
         # One write: a store is never complete without its record of what complete means
         self.group.attrs.update({"soma_integrity": integrity_record(self.group, self.partial),
@@ -473,6 +479,60 @@ def create_store(path, kind: str, *, force: bool = False, resume: bool = False, 
     parameters: a partial store is resumed only when it was started with the same fingerprint."""
     return StoreWriter(Path(path), kind, force=force, resume=resume, inputs=inputs, attrs=attrs,
                        fingerprint=fingerprint)
+
+
+TASK_LOG = "soma_tasks"  # the group of a partial store that records its finished tasks (removed at commit)
+
+
+class TaskLog:
+    """Which tasks of a resumable run have finished, and the small result (JSON) each gave, kept in the partial
+    store: one array per task, written after the task's part of the store, so a task counts as finished only
+    when its part is there. A record a kill cut short reads as not finished: that task runs again and
+    writes the same values. The tasks must be the same list in every run that shares a fingerprint."""
+
+    def __init__(self, writer: StoreWriter, n_tasks: int):
+        self.group = writer.group.require_group(TASK_LOG)
+        self.n_tasks = int(n_tasks)
+        self.results: dict[int, object] = {}
+        if writer.resumed:
+            for index in range(self.n_tasks):
+                name = f"{index:06d}"
+                if name not in self.group:
+                    continue
+                try:
+                    self.results[index] = json.loads(self.group[name][...].tobytes().decode("utf-8"))
+                except Exception:  # cut short by a kill: the task runs again
+                    continue
+
+    def pending(self) -> list[int]:
+        """The indices of the tasks still to run, in order."""
+        return [index for index in range(self.n_tasks) if index not in self.results]
+
+    def finish(self, index: int, result=None) -> None:
+        """Record task `index` as finished with `result` (JSON-serialisable), after its part is written."""
+        data = np.frombuffer(json.dumps(result).encode("utf-8"), dtype=np.uint8)
+        self.group.create_array(f"{index:06d}", shape=data.shape, dtype="uint8", chunks=(max(data.size, 1),),
+                                overwrite=True)[...] = data
+        self.results[index] = result
+
+
+def resume_fingerprint(parameters: dict, stores=()) -> str:
+    """A fingerprint (StoreWriter) of a run's `parameters` (JSON values) and its input files or `stores`: each
+    is named by its path, the digest of its (root) metadata and its modification time, so that a rerun over a
+    store written again since does not resume."""
+    import hashlib
+
+    identities = []
+    for path in map(Path, stores):
+        meta = path / "zarr.json" if path.is_dir() else path
+        try:
+            identity = [hashlib.sha256(meta.read_bytes()).hexdigest(), meta.stat().st_mtime_ns]
+        except OSError:
+            identity = None
+        identities.append([str(path.resolve()), identity])
+    text = json.dumps({"soma": __version__, "parameters": parameters, "stores": identities}, sort_keys=True,
+                      default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 def _read_root_attrs(path: Path) -> dict:

@@ -1,9 +1,12 @@
 """The triangulate stage: a detections store -> a tracks store of 3D landmarks (paper Sec. 3.3, Eq. 1).
 
-The capture is cut into time chunks (`ChunkTask`), each triangulated by `triangulate_chunk` on a local
-worker process or a Dask worker from the rows the store's offsets give for its frames; the parent writes
-the points and sums the counts. Reprojection errors are summarised with a histogram, as the median of a
-long capture's errors would not fit in memory.
+The capture is cut into time chunks (`chunk_frames`: what is in memory at a time, and the output's zarr
+chunk), grouped into tasks of whole chunks (`task_frames`, `ChunkTask`), each triangulated chunk by chunk
+by `triangulate_chunk` on a local worker process or a Dask worker from the rows the store's offsets give
+for its frames; the parent writes the points and sums the counts. Reprojection errors are summarised with
+a histogram, as the median of a long capture's errors would not fit in memory. With `resume`, each
+finished task is recorded in the partial store (formats.store.TaskLog, with its counts and histogram) and
+a rerun with the same inputs and parameters redoes only the others.
 """
 
 from __future__ import annotations
@@ -27,7 +30,8 @@ def triangulate(detections: Path | None = None, *, out: Path | None = None, forc
                 gate: float = DEFAULT_GATE_PX, min_views: int = DEFAULT_MIN_VIEWS,
                 refine_iterations: int = DEFAULT_REFINE_ITERATIONS, weighted: bool = False,
                 min_score: float | None = None, chunk_frames: int = DEFAULT_CHUNK_FRAMES,
-                workers: int | None = None, scheduler: str | None = None) -> dict:
+                task_frames: int | None = None, workers: int | None = None, scheduler: str | None = None,
+                resume: bool = False) -> dict:
     """Triangulate a detections store into a tracks store -> its manifest record {"kind": "tracks", "path",
     "frames", "landmarks", "landmarks_in_play", "reconstructed", "reconstructed_fraction",
     "median_reproj_error_px"}; the fraction is over the landmarks in play (the suit's, else the ids detected).
@@ -35,14 +39,16 @@ def triangulate(detections: Path | None = None, *, out: Path | None = None, forc
     detections: the store (None: the last detections manifest line on stdin). out: None for beside it
     (shot.detections.zarr -> shot.tracks.zarr). cameras: a calibration to use instead of the embedded one.
     canonical: a canonical store whose bind-pose landmarks tell apart the copies of repeated ids. gate:
-    pixels (inf: no view rejection). The others are `soma triangulate`'s options of the same names.
+    pixels (inf: no view rejection). task_frames: frames per parallel task, rounded up to whole chunks
+    (None: one chunk); the store does not depend on it. resume: keep an interrupted run's partial store and
+    continue it. The others are `soma triangulate`'s options of the same names.
     """
     import numpy as np
 
     from soma_cli.capture import tracks as tracks_core
     from soma_cli.formats.manifest import default_output, input_path
-    from soma_cli.formats.store import create_store, open_store
-    from soma_cli.runtime.parallel import absolute, run_tasks, scheduler_address
+    from soma_cli.formats.store import create_store, open_store, resume_fingerprint
+    from soma_cli.runtime.parallel import absolute, chunk_tasks, run_tasks, scheduler_address
 
     source = input_path(detections, "detections", "detections store")
     cameras = None if cameras is None else Path(cameras)
@@ -50,6 +56,8 @@ def triangulate(detections: Path | None = None, *, out: Path | None = None, forc
     _check_options(gate, min_views, refine_iterations, min_score, chunk_frames)
     if workers is not None and workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
+    if task_frames is not None and task_frames < 1:
+        raise InputError(f"--task-frames must be >= 1, got {task_frames}")
     store = open_store(source, "detections")
     attrs = store.attrs
     n_frames = _frame_count(store, source)
@@ -78,18 +86,32 @@ def triangulate(detections: Path | None = None, *, out: Path | None = None, forc
     reconstructed = 0
     store_attrs = {"fps": attrs.get("fps"), "n_markers": n_markers, "landmarks": n_landmarks,
                    "cameras": [c.name for c in rig.cameras], "triangulation": parameters}
-    tasks = [ChunkTask(absolute(source), start, min(n_frames, start + chunk_frames),
-                       offsets[:, start:min(n_frames, start + chunk_frames) + 1], rig, n_landmarks, settings, suit)
-             for start in range(0, n_frames, chunk_frames)]
-    with create_store(out, "tracks", force=force, inputs=inputs, attrs=store_attrs) as writer:
+    tasks = [ChunkTask(absolute(source), start, stop, offsets[:, start:stop + 1], rig, n_landmarks, settings, suit,
+                       chunk_frames)
+             for start, stop in chunk_tasks(n_frames, chunk_frames, task_frames or chunk_frames)]
+    fingerprint = resume_fingerprint({**parameters, "task_frames": task_frames or chunk_frames},
+                                     [p for p in (source, cameras, canonical) if p is not None])
+    with create_store(out, "tracks", force=force, resume=resume, inputs=inputs, attrs=store_attrs,
+                      fingerprint=fingerprint) as writer:
         chunks = (min(chunk_frames, n_frames), n_landmarks)
         points_out = writer.create_array("points", (n_frames, n_landmarks, 3), chunks=chunks + (3,),
                                          fill_value=np.nan)
         error_out = writer.create_array("reproj_error", (n_frames, n_landmarks), chunks=chunks, fill_value=np.nan)
         views_out = writer.create_array("n_views", (n_frames, n_landmarks), chunks=chunks, fill_value=0)
-        with log.progress("triangulating", total=n_frames, unit="frames") as advance:
-            for index, result in run_tasks(triangulate_chunk, tasks, workers=workers,
-                                           scheduler=scheduler_address(scheduler)):
+        finished = writer.task_log(len(tasks))
+        pending = finished.pending()
+        if writer.resumed:
+            log.info(f"{out}: resuming, {len(tasks) - len(pending)} of {len(tasks)} tasks already done")
+        for record in finished.results.values():
+            for name, value in record["counts"].items():
+                counts[name] += value
+            histogram[np.asarray(record["bins"], dtype=np.int64)] += np.asarray(record["bin_counts"], dtype=np.int64)
+            reconstructed += sum(record["bin_counts"])
+        with log.progress("triangulating", total=sum(tasks[i].stop - tasks[i].start for i in pending),
+                          unit="frames") as advance:
+            for position, result in run_tasks(triangulate_chunk, [tasks[i] for i in pending], workers=workers,
+                                              scheduler=scheduler_address(scheduler)):
+                index = pending[position]
                 start, stop = tasks[index].start, tasks[index].stop
                 if result.counts["suit_mismatch"]:
                     raise InputError(f"{source}: detections of frames {start}..{stop - 1} are marked as ids printed "
@@ -102,8 +124,12 @@ def triangulate(detections: Path | None = None, *, out: Path | None = None, forc
                     counts[name] += value
                 errors = result.reproj_error[np.isfinite(result.reproj_error)].astype(np.float64)
                 reconstructed += errors.size
-                histogram += np.bincount(np.minimum((errors / _ERROR_BIN_PX).astype(np.int64), _ERROR_BINS),
-                                         minlength=_ERROR_BINS + 1)
+                task_histogram = np.bincount(np.minimum((errors / _ERROR_BIN_PX).astype(np.int64), _ERROR_BINS),
+                                             minlength=_ERROR_BINS + 1)
+                histogram += task_histogram
+                bins = np.flatnonzero(task_histogram)
+                finished.finish(index, {"counts": {name: int(value) for name, value in result.counts.items()},
+                                        "bins": bins.tolist(), "bin_counts": task_histogram[bins].tolist()})
                 advance(stop - start)
         writer.attrs["triangulation_counts"] = counts
 
@@ -135,7 +161,8 @@ def triangulate(detections: Path | None = None, *, out: Path | None = None, forc
 
 @dataclass(frozen=True)
 class ChunkTask:
-    """Frames [start, stop) of the detections store at `source`; offsets: the store's offsets[:, start:stop+1]."""
+    """Frames [start, stop) of the detections store at `source`, triangulated `chunk_frames` at a time (start
+    is a multiple); offsets: the store's offsets[:, start:stop+1]."""
 
     source: str
     start: int
@@ -145,22 +172,31 @@ class ChunkTask:
     n_landmarks: int
     settings: object
     suit: object
+    chunk_frames: int
 
 
 def triangulate_chunk(task: ChunkTask):
-    """Read one chunk's detections and triangulate them -> FrameTracks with float32/int16 arrays."""
+    """Read one task's detections and triangulate them chunk by chunk (so that the result is the same whatever
+    the chunks per task) -> FrameTracks with float32/int16 arrays."""
     import numpy as np
 
-    from soma_cli.capture.tracks import FrameTracks, triangulate_frames
+    from soma_cli.capture.tracks import COUNT_NAMES, FrameTracks, triangulate_frames
     from soma_cli.formats.store import open_store
 
     store = open_store(task.source, "detections")
     offsets = np.asarray(task.offsets)
-    rows = read_rows(store, offsets, 0, offsets.shape[1] - 1, len(task.rig), Path(task.source), first_frame=task.start)
-    result = triangulate_frames(rows, task.rig, task.n_landmarks, task.start, task.stop - task.start, task.settings,
-                                task.suit)
-    return FrameTracks(result.points.astype(np.float32), result.reproj_error.astype(np.float32),
-                       result.n_views.astype(np.int16), result.counts)
+    parts, counts = [], dict.fromkeys(COUNT_NAMES, 0)
+    for start in range(task.start, task.stop, task.chunk_frames):
+        stop = min(start + task.chunk_frames, task.stop)
+        rows = read_rows(store, offsets, start - task.start, stop - task.start, len(task.rig), Path(task.source),
+                         first_frame=task.start)
+        result = triangulate_frames(rows, task.rig, task.n_landmarks, start, stop - start, task.settings, task.suit)
+        parts.append(result)
+        for name, value in result.counts.items():
+            counts[name] += value
+    return FrameTracks(np.concatenate([r.points for r in parts]).astype(np.float32),
+                       np.concatenate([r.reproj_error for r in parts]).astype(np.float32),
+                       np.concatenate([r.n_views for r in parts]).astype(np.int16), counts)
 
 
 # --- reading the detections store ------------------------------------------------------------------
