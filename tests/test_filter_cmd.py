@@ -203,3 +203,12 @@ def test_detections_store_is_not_tracks(tmp_path):
             w.write(name, value)
     result = run_soma("filter", tmp_path / "d.detections.zarr")
     assert result.returncode == 2 and "is a 'detections' store, expected 'tracks'" in result.stderr
+
+
+def test_an_interrupted_run_resumes_to_the_same_store(planted, tmp_path):
+    """Stopped after 2 of its 5 tasks (workers write their own chunks) and resumed: the uninterrupted store and
+    counts; --resume with another --window starts afresh."""
+    from resume_checks import check_resume
+
+    args = ["filter", planted["input"], "--chunk-frames", "7", "--task-frames", "14", "--workers", "1"]
+    check_resume(args, tmp_path / "resumed.tracks.zarr", tasks=2, kind="tracks", changed_args=["--window", "3"])

@@ -314,3 +314,13 @@ def test_residual_histogram_median():
     assert core.histogram_median(histogram) == pytest.approx(np.median(values), abs=0.006)
     assert np.isnan(core.histogram_median(np.zeros(core.HISTOGRAM_BINS, dtype=np.int64)))
 
+
+
+def test_an_interrupted_run_resumes_to_the_same_store(shot, tmp_path):
+    """Stopped after 1 of its 3 tasks and resumed: the uninterrupted store and manifest (visible fraction, median
+    from the recorded histograms); --resume with another --offset starts afresh."""
+    from resume_checks import check_resume
+
+    args = ["residuals", shot["tracks"], "--bind", shot["canonical"], "--motion", shot["motion_cm"],
+            "--chunk-frames", "16", "--task-frames", "16", "--workers", "1"]
+    check_resume(args, tmp_path / "resumed.residuals.zarr", tasks=1, kind="residuals", changed_args=["--offset", "1"])

@@ -7,7 +7,8 @@ from typing import Optional
 
 import typer
 
-from soma_cli.commands.options import force_option, out_option, scheduler_option, task_frames_option, workers_option
+from soma_cli.commands.options import (force_option, out_option, resume_option, scheduler_option, task_frames_option,
+                                       workers_option)
 from soma_cli.pipeline.filter import (
     DEFAULT_CHUNK_FRAMES,
     DEFAULT_MEDIAN_WINDOW,
@@ -24,6 +25,7 @@ def filter(  # noqa: A001 - the subcommand's name
                    "line on stdin.", show_default=False),
     out: Optional[Path] = out_option(None, "Output tracks store. Default: the input's name with .filtered.tracks.zarr (shot.tracks.zarr -> shot.filtered.tracks.zarr)."),
     force: bool = force_option('Replace the output if it exists.'),
+    resume: bool = resume_option(),
     consensus: bool = typer.Option(True, "--consensus/--no-consensus", help="Run the local motion consensus filter."),
     neighbours: int = typer.Option(DEFAULT_NEIGHBOURS, "--neighbours", metavar="K",
                                    help="Neighbouring markers compared by the consensus filter."),
@@ -86,4 +88,4 @@ def filter(  # noqa: A001 - the subcommand's name
     emit(**filter_tracks(tracks, out=out, force=force, consensus=consensus, neighbours=neighbours,
                          outlier_threshold=outlier_threshold, gap_fill=gap_fill, max_gap=max_gap, median=median,
                          window=window, chunk_frames=chunk_frames, task_frames=task_frames, workers=workers,
-                         scheduler=scheduler))
+                         scheduler=scheduler, resume=resume))

@@ -10,7 +10,8 @@ from typing import Optional
 
 import typer
 
-from soma_cli.commands.options import bind_option, bvh_units_option, force_option, out_option, scheduler_option, skeleton_tolerance_option, task_frames_option, workers_option
+from soma_cli.commands.options import (bind_option, bvh_units_option, force_option, out_option, resume_option,
+                                       scheduler_option, skeleton_tolerance_option, task_frames_option, workers_option)
 from soma_cli.pipeline.residuals import DEFAULT_CHUNK_FRAMES, TASK_LANDMARK_FRAMES
 
 
@@ -38,6 +39,7 @@ def residuals(
     scheduler: Optional[str] = scheduler_option("tasks", "the tracks store, the motion and the output folder"),
     out: Optional[Path] = out_option('OUT.zarr', "The residuals store to write. Default: the tracks store's name with .residuals.zarr (shot.tracks.zarr -> shot.residuals.zarr)."),
     force: bool = force_option('Replace the output if it exists.'),
+    resume: bool = resume_option(),
 ) -> None:
     """Canonical residuals of a shot: the tracked landmarks against the bind landmarks skinned by the shot's
     skeletal motion (paper 3.4).
@@ -66,7 +68,7 @@ def residuals(
     folder must be shared (the same path on every worker), as the tracks store and the motion are (each
     task reads its own frames of both; the template is read here and sent with the tasks). Memory does not
     grow with the length of the shot. The store is the same, bit for bit, whatever the
-    number of workers.
+    number of workers. A run interrupted with `--resume` is continued by the same command with `--resume`.
     """
     from soma_cli.formats.manifest import emit, input_path
     from soma_cli.pipeline import residuals as stage
@@ -75,4 +77,4 @@ def residuals(
     emit(**stage.residuals(source, input_path(bind, "canonical", "canonical store"), motion, out,
                            bvh_units=bvh_units, offset=offset, skeleton_tolerance=skeleton_tolerance, shot=shot,
                            chunk_frames=chunk_frames, task_frames=task_frames, workers=workers, scheduler=scheduler,
-                           force=force))
+                           force=force, resume=resume))

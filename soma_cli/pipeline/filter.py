@@ -6,7 +6,8 @@ task). A task (`filter_frames`, on a local worker process or a Dask worker) writ
 output store itself and returns only its counts: the chunks are distinct, so tasks never write the same
 file, and the points do not travel back through the parent (or the scheduler). Each chunk is computed
 exactly as a one-process run computes it, so the store is the same bit for bit whatever the number of
-workers.
+workers. With `resume`, the parent records each finished task and its counts in the partial store
+(formats.store.TaskLog) and a rerun with the same input and parameters runs only the others.
 """
 
 from __future__ import annotations
@@ -35,22 +36,22 @@ def filter_tracks(tracks: Path | None = None, *, out: Path | None = None, force:
                   outlier_threshold: float = DEFAULT_OUTLIER_THRESHOLD_M, gap_fill: bool = True,
                   max_gap: int = PAPER_MAX_GAP, median: bool = True, window: int = DEFAULT_MEDIAN_WINDOW,
                   chunk_frames: int = DEFAULT_CHUNK_FRAMES, task_frames: int | None = None,
-                  workers: int | None = None, scheduler: str | None = None) -> dict:
+                  workers: int | None = None, scheduler: str | None = None, resume: bool = False) -> dict:
     """Refine a tracks store (motion consensus, 3D gap filling, temporal median) into a new one -> its
     manifest record {"kind": "tracks", "path", "frames", "landmarks", "removed_points",
     "removed_marker_frames", "filled_points", "median_changed_points"}.
 
     tracks: the store (None: the last tracks manifest line on stdin). out: None for shot.filtered.tracks.zarr
     beside it. outlier_threshold: tau_out in metres; max_gap: tau_max in frames; window: the median's odd
-    window. task_frames: frames per parallel task (None: about TASK_LANDMARK_FRAMES landmark-frames). The
-    others are `soma filter`'s options of the same names.
+    window. task_frames: frames per parallel task (None: about TASK_LANDMARK_FRAMES landmark-frames).
+    resume: keep an interrupted run's partial store and continue it. The others are `soma filter`'s options of the same names.
     """
     import numpy as np
 
     from soma_cli.capture import tracks as tracks_core
     from soma_cli.capture.filters import markers_of_landmarks
     from soma_cli.formats.manifest import default_output, input_path
-    from soma_cli.formats.store import create_store, open_store
+    from soma_cli.formats.store import create_store, open_store, resume_fingerprint
     from soma_cli.runtime.parallel import (absolute, chunk_tasks, close_output, open_output, run_tasks,
                                            scheduler_address)
 
@@ -88,7 +89,9 @@ def filter_tracks(tracks: Path | None = None, *, out: Path | None = None, force:
     step = min(chunk_frames, n_frames) or 1
     if task_frames is None:
         task_frames = max(1, TASK_LANDMARK_FRAMES // max(n_landmarks, 1))
-    with create_store(out, "tracks", force=force, inputs=[source], attrs=attrs) as writer:
+    fingerprint = resume_fingerprint({"steps": steps, "chunk_frames": step, "task_frames": task_frames}, [source])
+    with create_store(out, "tracks", force=force, resume=resume, inputs=[source], attrs=attrs,
+                      fingerprint=fingerprint) as writer:
         chunks = (step, n_landmarks)
         writer.create_array("points", (n_frames, n_landmarks, 3), chunks=chunks + (3,), fill_value=np.nan)
         writer.create_array("reproj_error", (n_frames, n_landmarks), chunks=chunks, fill_value=np.nan)
@@ -98,11 +101,21 @@ def filter_tracks(tracks: Path | None = None, *, out: Path | None = None, force:
         tasks = [FilterTask(absolute(source), absolute(writer.partial), token, start, stop, step, settings, halo,
                             marker_of_landmark, "changed" in store)
                  for start, stop in chunk_tasks(n_frames, step, task_frames)]
-        with log.progress("filtering", total=n_frames, unit="frames") as advance:
-            for index, task_counts in run_tasks(filter_frames, tasks, workers=workers,
-                                                scheduler=scheduler_address(scheduler)):
+        finished = writer.task_log(len(tasks))
+        pending = finished.pending()
+        if writer.resumed:
+            log.info(f"{out}: resuming, {len(tasks) - len(pending)} of {len(tasks)} tasks already done")
+        for task_counts in finished.results.values():
+            for name in FILTER_COUNTS:
+                counts[name] += task_counts[name]
+        with log.progress("filtering", total=sum(tasks[i].stop - tasks[i].start for i in pending),
+                          unit="frames") as advance:
+            for position, task_counts in run_tasks(filter_frames, [tasks[i] for i in pending], workers=workers,
+                                                   scheduler=scheduler_address(scheduler)):
+                index = pending[position]
                 for name in FILTER_COUNTS:
                     counts[name] += task_counts[name]
+                finished.finish(index, task_counts)
                 advance(tasks[index].stop - tasks[index].start)
         close_output(writer.partial)
         for entry in steps:

@@ -9,7 +9,9 @@ Dask workers). The parent reads only the BVH's header and where each frame line 
 and its frames of the tracks store, writes its chunks of the output store itself and returns only the
 |delta| histogram and the visible count: the chunks are distinct files, so tasks never write the same one,
 and the arrays do not travel back through the parent (or the scheduler). Each chunk is computed as a
-one-process run computes it, so the store is the same bit for bit whatever the number of workers.
+one-process run computes it, so the store is the same bit for bit whatever the number of workers. With
+`resume`, the parent records each finished task and its histogram in the partial store
+(formats.store.TaskLog) and a rerun with the same inputs and parameters runs only the others.
 """
 
 from __future__ import annotations
@@ -34,12 +36,13 @@ def residuals(tracks: Path, canonical: Path, motion: Path, out: Path | None = No
               bvh_units: str = DEFAULT_BVH_UNITS, offset: int = 0,
               skeleton_tolerance: float = DEFAULT_SKELETON_TOLERANCE_M, shot: str | None = None,
               chunk_frames: int = DEFAULT_CHUNK_FRAMES, task_frames: int | None = None, workers: int | None = None,
-              scheduler: str | None = None, force: bool = False) -> dict:
+              scheduler: str | None = None, force: bool = False, resume: bool = False) -> dict:
     """Write the residuals store of the shot `tracks` (a tracks store) against `canonical` (the canonical store)
     posed by `motion` (a BVH on the bind skeleton, `bvh_units` a unit) -> the manifest (kind "residuals").
     out: default the tracks store's name with .residuals.zarr. Frame `offset` of the motion goes with track
     frame 0. Tasks of `task_frames` frames (default about TASK_LANDMARK_FRAMES landmark-frames) run on
-    `workers` local processes or the Dask `scheduler`; the store is the same whatever their number.
+    `workers` local processes or the Dask `scheduler`; the store is the same whatever their number. resume:
+    keep an interrupted run's partial store and continue it.
     InputError (nothing written) when the inputs do not belong together or `out` exists without `force`."""
     import numpy as np
 
@@ -47,7 +50,7 @@ def residuals(tracks: Path, canonical: Path, motion: Path, out: Path | None = No
     from soma_cli.formats.bvh import AUTO_BVH_UNITS, bvh_units_to_metres
     from soma_cli.formats.bvh_stream import open_bvh_stream
     from soma_cli.formats.manifest import default_output
-    from soma_cli.formats.store import create_store, open_store
+    from soma_cli.formats.store import create_store, open_store, resume_fingerprint
     from soma_cli.runtime.parallel import (absolute, chunk_tasks, close_output, open_output, run_tasks,
                                            scheduler_address)
 
@@ -104,7 +107,10 @@ def residuals(tracks: Path, canonical: Path, motion: Path, out: Path | None = No
     step = min(chunk_frames, n_frames)
     if task_frames is None:
         task_frames = max(1, TASK_LANDMARK_FRAMES // max(n_landmarks, 1))
-    with create_store(out, "residuals", force=force, inputs=[source, canonical_path, motion], attrs=attrs) as writer:
+    fingerprint = resume_fingerprint({**attrs, "chunk_frames": step, "task_frames": task_frames,
+                                      "skeleton_tolerance": skeleton_tolerance}, [source, canonical_path, motion])
+    with create_store(out, "residuals", force=force, resume=resume, inputs=[source, canonical_path, motion],
+                      attrs=attrs, fingerprint=fingerprint) as writer:
         writer.create_array("pose6d", (n_frames, n_joints, 6), chunks=(step, n_joints, 6))
         writer.create_array("root_translation", (n_frames, 3), chunks=(step, 3))
         writer.create_array("features", (n_frames, 9 * (n_joints - 1)), chunks=(step, max(9 * (n_joints - 1), 1)))
@@ -123,11 +129,23 @@ def residuals(tracks: Path, canonical: Path, motion: Path, out: Path | None = No
                                       alignment.track_start, skeleton, stream.frame_time, first,
                                       replace(stream, path=Path(absolute(stream.path))),
                                       frame_index.range(first, last), units_m, positions, bind))
-        with log.progress("residuals", total=n_frames, unit="frames") as advance:
-            for index, (bins, counts, task_visible) in run_tasks(residual_frames, tasks, workers=workers,
-                                                                 scheduler=scheduler_address(scheduler)):
+        finished = writer.task_log(len(tasks))
+        pending = finished.pending()
+        if writer.resumed:
+            log.info(f"{out}: resuming, {len(tasks) - len(pending)} of {len(tasks)} tasks already done")
+        for record in finished.results.values():
+            histogram[np.asarray(record["bins"], dtype=np.int64)] += np.asarray(record["counts"], dtype=np.int64)
+            visible += record["visible"]
+        with log.progress("residuals", total=sum(tasks[i].stop - tasks[i].start for i in pending),
+                          unit="frames") as advance:
+            for position, (bins, counts, task_visible) in run_tasks(
+                    residual_frames, [tasks[i] for i in pending], workers=workers,
+                    scheduler=scheduler_address(scheduler)):
+                index = pending[position]
                 histogram[bins] += counts
                 visible += task_visible
+                finished.finish(index, {"bins": np.asarray(bins).tolist(), "counts": np.asarray(counts).tolist(),
+                                        "visible": int(task_visible)})
                 advance(tasks[index].stop - tasks[index].start)
         close_output(writer.partial)
         visible_fraction = visible / float(n_frames * n_landmarks) if n_landmarks else 0.0
