@@ -14,11 +14,16 @@ from soma_cli.commands.options import bind_option, device_option, force_option, 
 from soma_cli.model.basis import REACH_M
 from soma_cli.model.schedule import DEFAULT_LR as PLATEAU_LR
 from soma_cli.model.schedule import MAGNITUDE_SKIN, PAPER_LR, PRIOR_FRAMES
+from soma_cli.model.weights import PAPER_WEIGHTS
 from soma_cli.pipeline.train import ARCHITECTURE, BATCH_SIZE, CLIP, DEFAULT_THREADS, training_defaults
 
 
-def _weight(default: float, flag: str, what: str):
-    return typer.Option(default, flag, metavar="W", min=0.0, help=f"Weight of {what} (the paper's {default:g}).")
+def _weight(name: str, what: str, flag: str | None = None):
+    """The option `flag` (default --NAME, underscores as dashes) of LossWeights field `name`, its default the
+    paper's."""
+    default = getattr(PAPER_WEIGHTS, name)
+    return typer.Option(default, flag or "--" + name.replace("_", "-"), metavar="W", min=0.0,
+                        help=f"Weight of {what} (the paper's {default:g}).")
 
 
 def train(
@@ -31,17 +36,17 @@ def train(
     architecture: str = typer.Option(ARCHITECTURE, "--arch", metavar="linear|mlp|unet",
                                      help="Network of both displacement models: the paper's U-Net, or the "
                                           "Table 3 baselines (an MLP without skips, a linear map)."),
-    lambda_data: float = _weight(50.0, "--lambda-data", "the marker data term E_data"),
-    smooth_muscle: float = _weight(100.0, "--smooth-muscle", "the smoothness of D_musc"),
-    smooth_skin: float = _weight(200.0, "--smooth-skin", "the smoothness of D_res"),
-    bi_muscle: float = _weight(100.0, "--bi-muscle", "the biharmonic energy of D_musc"),
-    bi_skin: float = _weight(200.0, "--bi-skin", "the biharmonic energy of D_res"),
-    stretch_muscle: float = _weight(1000.0, "--stretch-muscle", "the edge stretch of the muscle layer"),
-    stretch_skin: float = _weight(1000.0, "--stretch-skin", "the edge stretch of the skin layer"),
-    tang_muscle: float = _weight(1.0, "--tang-muscle", "the tangential part of D_musc"),
-    tang_skin: float = _weight(0.1, "--tang-skin", "the tangential part of D_res"),
-    vol_muscle: float = _weight(1000.0, "--vol-muscle", "the posed muscle->bone prism volumes"),
-    vol_skin: float = _weight(1000.0, "--vol-skin", "the canonical skin->muscle prism volumes"),
+    lambda_data: float = _weight("data", "the marker data term E_data", "--lambda-data"),
+    smooth_muscle: float = _weight("smooth_muscle", "the smoothness of D_musc"),
+    smooth_skin: float = _weight("smooth_skin", "the smoothness of D_res"),
+    bi_muscle: float = _weight("bi_muscle", "the biharmonic energy of D_musc"),
+    bi_skin: float = _weight("bi_skin", "the biharmonic energy of D_res"),
+    stretch_muscle: float = _weight("stretch_muscle", "the edge stretch of the muscle layer"),
+    stretch_skin: float = _weight("stretch_skin", "the edge stretch of the skin layer"),
+    tang_muscle: float = _weight("tang_muscle", "the tangential part of D_musc"),
+    tang_skin: float = _weight("tang_skin", "the tangential part of D_res"),
+    vol_muscle: float = _weight("vol_muscle", "the posed muscle->bone prism volumes"),
+    vol_skin: float = _weight("vol_skin", "the canonical skin->muscle prism volumes"),
     ablate: Optional[List[str]] = typer.Option(
         None, "--ablate", metavar="GROUP", show_default=False,
         help="Switch off a group of energies on both layers (the paper's Table 3): physics (biharmonic, stretch, "

@@ -40,13 +40,14 @@ Where the paper is not exact, these choices (each documented at its function):
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 
 from soma_cli.geometry.mesh_ops import (face_areas, layer_prism_volumes, uniform_laplacian, unique_edges,
                                         vertex_normals, voronoi_areas)
+from soma_cli.model.weights import LossWeights  # noqa: F401 - also the energies' public name
 
 MIN_REST_VOLUME = 1e-3  # P*: prisms with |Vol(p0)| > MIN_REST_VOLUME * median |Vol(p0)|
 VOLUME_EPS = 1e-2  # epsilon of E_vol = VOLUME_EPS * median |Vol(p0)| of the layer pair
@@ -387,44 +388,6 @@ def volume_energy(outer, inner, prisms: PrismOperators, rest_volumes, eps: float
 
 # ---------------------------------------------------------------------------------------------------------
 # weights, ablations and the full objective
-
-
-@dataclass(frozen=True)
-class LossWeights:
-    """The lambdas of E_total, defaults from the supplementary "Loss Formulation and Regularization Weights".
-    `vol_skin` is the skin->muscle (subcutaneous) prisms, canonical space; `vol_muscle` the muscle->bone
-    prisms, posed space. `magnitude_skin` weighs E_mag of D_res (`magnitude_energy`), not one of the
-    paper's energies: 0 here (the paper's objective); `soma train` sets its own default (the layer split)."""
-
-    data: float = 50.0
-    smooth_muscle: float = 100.0
-    smooth_skin: float = 200.0
-    bi_muscle: float = 100.0
-    bi_skin: float = 200.0
-    stretch_muscle: float = 1000.0
-    stretch_skin: float = 1000.0
-    tang_muscle: float = 1.0
-    tang_skin: float = 0.1
-    vol_muscle: float = 1000.0
-    vol_skin: float = 1000.0
-    magnitude_skin: float = 0.0
-
-    def to_dict(self) -> dict[str, float]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict) -> "LossWeights":
-        """Raises ValueError on unknown names or non-numeric / negative values."""
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - names)
-        if unknown:
-            raise ValueError(f"unknown loss weight(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
-        clean = {}
-        for name, value in values.items():
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
-                raise ValueError(f"loss weight {name} must be a finite number >= 0, got {value!r}")
-            clean[name] = float(value)
-        return cls(**clean)
 
 
 # The paper's Table 3 ablations -> the energies each one switches off (both layers). The paper's
