@@ -584,7 +584,8 @@ def test_inverted_board_needs_inverted():
 
 def test_calibrate_videos(board_recording, tmp_path):
     """The same recording as MJPG videos cam_0.avi ...: read through soma's video reader, the frame rate comes
-    from the files, and the calibration is the image folders' within MJPG's loss."""
+    from the files, and the calibration is the image folders' within MJPG's loss; with the board found in
+    tasks of 20 frames on a Dask cluster, the same calibration file."""
     import cv2
 
     from soma_cli.formats.video import write_video
@@ -602,6 +603,15 @@ def test_calibrate_videos(board_recording, tmp_path):
     assert rig.names == truth.names and all(camera.fps == 25.0 for camera in rig)
     for centre_error, angle_error in aligned_errors(rig, truth):
         assert centre_error < 0.005 and angle_error < 0.3
+    # tasks of 20 frames (two of each camera's start with a seek) on a Dask cluster: the same file
+    from dask.distributed import LocalCluster
+
+    shared = tmp_path / "shared.toml"
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        result = run_soma("calibrate", videos, *RENDERED_BOARD, "--format", "aniposelib", "--task-frames", "20",
+                          "--scheduler", cluster.scheduler_address, "-o", shared)
+    assert result.returncode == 0, result.stderr
+    assert shared.read_text() == out.read_text()
 
 
 # --- recording layouts: anipose and Pose2Sim, and caliscope's found without --cameras --------------------

@@ -7,7 +7,8 @@ from typing import List, Optional
 
 import typer
 
-from soma_cli.commands.options import force_option, inverted_option, out_option, workers_option
+from soma_cli.commands.options import (force_option, inverted_option, out_option, scheduler_option, task_frames_option,
+                                       workers_option)
 
 
 def calibrate(
@@ -60,13 +61,18 @@ def calibrate(
              "out of its printed face. Default: the frame in which the most cameras see the board."),
     fps: Optional[float] = typer.Option(None, "--fps", metavar="HZ", show_default=False,
                                         help="Frame rate recorded in the calibration (default: the videos')."),
-    workers: Optional[int] = workers_option("cameras (the board is found in each camera's frames by one worker)"),
+    workers: Optional[int] = workers_option("tasks"),
+    scheduler: Optional[str] = scheduler_option("tasks", "the input videos or image folders"),
+    task_frames: Optional[int] = task_frames_option(
+        "Frames of one camera per parallel task (the board is found in each task's frames by one worker). "
+        "Default: all of a camera's frames."),
 ) -> None:
     """Calibrate cameras from views of a ChArUco board or a checkerboard.
 
     Intrinsics. The board's inner corners are found in every frame (every --every-th; OpenCV's
     CharucoDetector, or findChessboardCorners and cornerSubPix for a checkerboard, which must be seen
-    whole), each camera's frames by one of --workers local processes. Of each
+    whole), in tasks of --task-frames frames of one camera on --workers local processes or a Dask
+    cluster (--scheduler); the calibration does not depend on how the frames are shared. Of each
     camera's views with at least 6 corners off one line, at most --max-views are chosen to cover the
     image (greedily, on an 8 x 8 grid of cells: the view covering most cells no chosen view covers, then
     most of the least covered ones), and
@@ -97,4 +103,4 @@ def calibrate(
         square_size=square_size, marker_size=marker_size, dictionary=dictionary, inverted=inverted,
         legacy_pattern=legacy_pattern, distortion=distortion, max_views=max_views, every=every,
         intrinsics=intrinsics, fix_intrinsics=fix_intrinsics, intrinsics_only=intrinsics_only,
-        origin_frame=origin_frame, fps=fps, workers=workers))
+        origin_frame=origin_frame, fps=fps, workers=workers, scheduler=scheduler, task_frames=task_frames))

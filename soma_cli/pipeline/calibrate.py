@@ -25,10 +25,13 @@ def calibrate(inputs: list[Path], *, squares: str, square_size: float, out: Path
               dictionary: str = "DICT_4X4_1000", inverted: bool = False, legacy_pattern: bool = False,
               distortion: int = 5, max_views: int = 40, every: int = 1, intrinsics: Path | None = None,
               fix_intrinsics: bool = False, intrinsics_only: bool = False, origin_frame: int | None = None,
-              fps: float | None = None, workers: int | None = None) -> dict:
+              fps: float | None = None, workers: int | None = None, scheduler: str | None = None,
+              task_frames: int | None = None) -> dict:
     """Calibrate the cameras of `inputs` (one video or image folder per camera, or one folder of them; see
     `soma calibrate --help` for every option) and write the calibration to `out` -> the manifest record
-    {"kind": "cameras", "path", "format", "cameras", "rms_px", "extrinsics", "origin_frame", "per_camera"}."""
+    {"kind": "cameras", "path", "format", "cameras", "rms_px", "extrinsics", "origin_frame", "per_camera"}.
+    The board is found by tasks of `task_frames` frames of one camera (None: all its frames) on `workers`
+    local processes or the Dask `scheduler`; the calibration does not depend on either."""
     import numpy as np
 
     from soma_cli.capture import calibration as core
@@ -36,7 +39,7 @@ def calibrate(inputs: list[Path], *, squares: str, square_size: float, out: Path
     from soma_cli.formats.recording import camera_inputs as _camera_inputs, match_cameras
     from soma_cli.formats.cameras import WRITE_FORMATS, load_cameras, save_cameras_as
     from soma_cli.formats.video import open_video
-    from soma_cli.runtime.parallel import absolute, run_tasks
+    from soma_cli.runtime.parallel import absolute, run_tasks, scheduler_address
 
     if output_format not in WRITE_FORMATS:
         raise InputError(f"--format must be one of {', '.join(WRITE_FORMATS)}, got {output_format!r}")
@@ -53,6 +56,8 @@ def calibrate(inputs: list[Path], *, squares: str, square_size: float, out: Path
                          "between cameras; calibrate with --board charuco, or each camera alone with --intrinsics-only")
     if fps is not None and not fps > 0:
         raise InputError(f"--fps must be a positive number, got {fps}")
+    if task_frames is not None and task_frames < 1:
+        raise InputError(f"--task-frames must be >= 1, got {task_frames}")
     out = out or (camera_inputs[0][1].parent / DEFAULT_OUTPUTS[output_format])
     if out.exists() and not force:
         raise InputError(f"{out}: already exists; pass --force to replace it")
@@ -83,11 +88,19 @@ def calibrate(inputs: list[Path], *, squares: str, square_size: float, out: Path
         core.BoardDetector(board)
     except ValueError as error:
         raise InputError(f"the board cannot be built: {error}") from None
-    tasks = [BoardTask(absolute(path), fps, board, every, n_frames) for _name, path in camera_inputs]
-    with log.progress("finding the board", total=len(tasks), unit="cameras") as advance:
-        for c, found in run_tasks(find_board_task, tasks, workers=workers):
-            observations[c] = found
-            advance()
+    tasks = []
+    for c, ((_name, path), source) in enumerate(zip(camera_inputs, sources)):
+        step = task_frames or max(source.frame_count, 1)
+        tasks += [BoardTask(absolute(path), board, every, c, start, min(start + step, source.frame_count))
+                  for start in range(0, source.frame_count, step)]
+    with log.progress("finding the board", total=sum(task.stop - task.start for task in tasks),
+                      unit="frames") as advance:
+        for index, found in run_tasks(find_board_task, tasks, workers=workers, scheduler=scheduler_address(scheduler)):
+            task = tasks[index]
+            for frame, corners in found.items():
+                if frame // every < n_frames:
+                    observations[task.camera, frame // every] = corners
+            advance(task.stop - task.start)
     sizes = [(source.width, source.height) for source in sources]
     for c, name in enumerate(names):
         found = int(np.count_nonzero(np.isfinite(observations[c, :, :, 0]).any(axis=1)))
@@ -113,27 +126,33 @@ def calibrate(inputs: list[Path], *, squares: str, square_size: float, out: Path
 
 @dataclass(frozen=True)
 class BoardTask:
-    """Find the board in every `every`-th frame of one camera's video or image folder (path)."""
+    """Find the board in every `every`-th frame (counted from frame 0) of frames [start, stop) of one camera's
+    video or image folder (`path`, input `camera`)."""
 
     path: str
-    fps: float | None
     board: object
     every: int
-    n_frames: int
+    camera: int
+    start: int
+    stop: int
 
 
-def find_board_task(task: BoardTask):
-    """-> (n_frames, N, 2) the board's corners in frames 0, every, 2 every, ... (NaN = not found)."""
-    import numpy as np
-
+def find_board_task(task: BoardTask) -> dict:
+    """-> {frame: (N, 2) the board's corners (NaN = not found)} for the task's frames that are multiples of
+    `every` and decode."""
     from soma_cli.capture.calibration import BoardDetector
-    from soma_cli.formats.video import open_video
+    from soma_cli.formats.video import iter_frame_range, open_video
 
     detector = BoardDetector(task.board)
-    found = np.full((task.n_frames, task.board.n_corners, 2), np.nan)
-    for index, image in open_video(task.path, fps=task.fps):
-        if index % task.every == 0 and index // task.every < task.n_frames:
-            found[index // task.every] = detector.detect(image)
+    # from frame 0 the stream is read as one piece (FrameSource also reports damaged frames); a later share
+    # starts with a seek
+    frames = open_video(task.path) if task.start == 0 else iter_frame_range(task.path, task.start, task.stop)
+    found = {}
+    for index, image in frames:
+        if index >= task.stop:
+            break
+        if index % task.every == 0:
+            found[index] = detector.detect(image)
     return found
 
 
