@@ -123,6 +123,69 @@ def test_ridge_coefficients_equal_a_direct_least_squares_solve():
     np.testing.assert_allclose(plain[3], np.linalg.lstsq(x1, delta[mask[:, 3], 3], rcond=None)[0], atol=1e-9)
 
 
+def test_local_columns_are_a_landmarks_skinning_joints_and_their_parents():
+    parents = np.array([-1, 0, 1, 2, 1])  # root -> spine -> arm -> hand, spine -> head
+    weights = np.array([[0.0, 0.0, 0.7, 0.3, 0.0],   # on the arm and the hand
+                        [1.0, 0.0, 0.0, 0.0, 0.0],   # on the root alone (it has no features)
+                        [0.0, 0.0, 0.0, 0.0, 1.0]])  # on the head
+    def joints(levels):
+        columns = linear_fit.local_feature_columns(weights, parents, levels)
+        assert columns.shape == (3, 9 * 4)
+        blocks = columns.reshape(3, 4, 9)
+        assert (blocks.all(-1) == blocks.any(-1)).all()  # whole joints
+        return [sorted(int(j) + 1 for j in np.flatnonzero(row)) for row in blocks.any(-1)]
+    assert joints(0) == [[2, 3], [], [4]]
+    assert joints(1) == [[1, 2, 3], [], [1, 4]]
+    assert joints(3) == [[1, 2, 3], [], [1, 4]]
+    assert joints(None) == [[1, 2, 3, 4]] * 3
+
+
+def test_local_ridge_is_the_direct_solve_on_the_landmarks_own_features():
+    rng = np.random.default_rng(6)
+    n_frames, n_features, n_landmarks = 80, 18, 4
+    features = rng.normal(size=(n_frames, n_features))
+    delta = rng.normal(size=(n_frames, n_landmarks, 3))
+    mask = rng.random((n_frames, n_landmarks)) > 0.2
+    delta[~mask] = np.nan
+    columns = np.zeros((n_landmarks, n_features), bool)
+    columns[0, :9] = columns[1, 9:] = columns[2, :] = True  # landmark 3 sees none: its mean alone
+    alpha = 0.7
+    fitted = linear_fit.ridge_coefficients(features, delta, mask, np.arange(n_landmarks), (alpha,), columns)[alpha]
+    for k in range(n_landmarks):
+        seen = np.flatnonzero(columns[k])
+        x, y = features[mask[:, k]][:, seen], delta[mask[:, k], k]
+        xc, yc = x - x.mean(0), y - y.mean(0)
+        w = np.linalg.lstsq(np.vstack([xc, math.sqrt(alpha) * np.eye(len(seen))]),
+                            np.vstack([yc, np.zeros((len(seen), 3))]), rcond=None)[0]
+        np.testing.assert_allclose(fitted[k, seen], w, atol=1e-10)
+        np.testing.assert_allclose(fitted[k, n_features], y.mean(0) - x.mean(0) @ w, atol=1e-10)
+        unseen = np.setdiff1d(np.arange(n_features), seen)
+        assert (fitted[k, unseen] == 0).all()
+
+
+def test_a_local_fit_does_not_give_one_joints_bulge_to_a_joint_moving_with_it():
+    """Two joints that move together in training (a curl bends the back with the elbow): a landmark moved by
+    the first alone is fitted on its own joint's features and predicted right when the second moves alone;
+    the global fit splits the effect between them and predicts a bulge where there is none."""
+    rng = np.random.default_rng(7)
+    n_frames = 200
+    a = rng.uniform(0, 1, n_frames)
+    train = np.zeros((n_frames, 18))
+    train[:, 0] = a
+    train[:, 9] = a + rng.normal(0, 0.01, n_frames)  # the coupled joint
+    gain = np.array([0.0, 0.01, 0.0])  # 1 cm per unit of joint 1's feature 0
+    delta = (train[:, 0, None] * gain)[:, None, :] + rng.normal(0, 2e-4, (n_frames, 1, 3))
+    mask = np.ones((n_frames, 1), bool)
+    test = np.zeros((50, 18))
+    test[:, 9] = np.linspace(0, 1, 50)  # the coupled joint moves alone: no displacement
+    errors = {}
+    for name, columns in {"local": np.r_[np.ones(9, bool), np.zeros(9, bool)][None], "global": None}.items():
+        fit = linear_fit.fit_landmarks(train, delta, mask, np.arange(1), columns=columns)
+        errors[name] = np.linalg.norm(linear_fit.landmark_predictions(fit.coefficients, test), axis=-1).max()
+    print(f"largest false bulge: local {errors['local'] * 1e3:.2f} mm, global {errors['global'] * 1e3:.2f} mm")
+    assert errors["local"] < 5e-4 < 1e-3 < errors["global"]  # measured: 0.13 and 1.93 mm
+
+
 def test_alpha_is_chosen_by_the_validation_error():
     rng = np.random.default_rng(4)
     features = rng.normal(size=(200, 20))
