@@ -8,7 +8,7 @@ landmark and frame, one 2D point per camera. This module is the glue between the
    (instances) for an id printed more than once.
 2. `triangulate_frames` turns the detections of a range of frames into tracks: it decides which marker
    each detection is (`resolve_instances` for the ambiguous ones), scatters the corners into per-point
-   views and runs `triangulate_views` (undistortion, robust DLT, Levenberg-Marquardt on Eq. 1).
+   views and runs `triangulate_view_lists` (undistortion, robust DLT, Levenberg-Marquardt on Eq. 1).
 3. `instance_priors` predicts where each copy of a repeated id should be, from a reference shape of the
    suit (the canonical store's bound landmarks) and the markers already reconstructed in the same frame.
 
@@ -34,7 +34,7 @@ from soma_cli.capture.triangulation import (
     assign_instances,
     reprojection_errors,
     triangulate_dlt,
-    triangulate_views,
+    triangulate_view_lists,
 )
 
 CORNERS_PER_MARKER = 4
@@ -49,7 +49,11 @@ DEFAULT_REFERENCE_NEIGHBOURS = 6
 # inside the neighbourhood can put it some centimetres off; copies of one id are printed far apart
 # (tens of centimetres), so 10 cm keeps every plausible prediction and no wrong copy.
 DEFAULT_MAX_PRIOR_DISTANCE_M = 0.1
-_VIEW_SLOTS_PER_BLOCK = 1 << 21  # cameras x points per call of triangulate_views: temporaries ~100 MB
+# Points per call of triangulate_view_lists: this // cameras (17,476 at 120 cameras). The random view subsets
+# of its hypothesis step are drawn once per call, so the block size is part of the result, not only of the
+# memory (~10 views a point: ~20 MB of views a block).
+_VIEW_SLOTS_PER_BLOCK = 1 << 21
+_PRIOR_FITS_PER_BLOCK = 1 << 14  # rigid fits of `instance_priors` at a time: ~10 MB per temporary
 
 
 # --- the suit's markers ---------------------------------------------------------------------------
@@ -331,8 +335,7 @@ def triangulate_points(camera: np.ndarray, key: np.ndarray, pixels: np.ndarray, 
     0 for views the triangulation rejected, -1 for views never offered to it (see below).
     Views below settings.min_score are dropped; a camera that reports the same point twice loses both
     views (it cannot say which is right); points with fewer than min_views views left are missing. The
-    rest go to `triangulate_views` in blocks of points, the (C, N, 2) view arrays of a block holding
-    at most ~2 M views.
+    rest go to `triangulate_view_lists` in blocks of 2^21 // C points (see _VIEW_SLOTS_PER_BLOCK).
     """
     n_cameras = len(rig)
     view = np.arange(camera.size)
@@ -362,17 +365,12 @@ def triangulate_points(camera: np.ndarray, key: np.ndarray, pixels: np.ndarray, 
     for b, start in enumerate(range(0, n_points, block)):
         stop = min(n_points, start + block)
         views = order[bounds[b]:bounds[b + 1]]
-        local, view_camera = point[views] - start, camera[view[views]]
-        view_pixels = np.full((n_cameras, stop - start, 2), np.nan)
-        view_pixels[view_camera, local] = pixels[view[views]]
-        view_weights = None
-        if weight is not None:
-            view_weights = np.zeros((n_cameras, stop - start))
-            view_weights[view_camera, local] = weight[views]
-        result = triangulate_views(view_pixels, K, dist, R, t, view_weights, gate_px=settings.gate_px,
-                                   min_views=settings.min_views, refine_iterations=settings.refine_iterations)
+        result = triangulate_view_lists(pixels[view[views]], point[views] - start, camera[view[views]], stop - start,
+                                        K, dist, R, t, None if weight is None else weight[views],
+                                        gate_px=settings.gate_px, min_views=settings.min_views,
+                                        refine_iterations=settings.refine_iterations)
         points[start:stop], rms[start:stop], n_views[start:stop] = result.points, result.rms_error, result.n_views
-        used[view[views]] = result.used[view_camera, local]
+        used[view[views]] = result.used
     found = np.all(np.isfinite(points), axis=1)
     return keys[found], points[found], rms[found], n_views[found], used
 
@@ -472,17 +470,22 @@ def resolve_instances(rows: DetectionRows, rig: CameraRig, copies: np.ndarray, p
     K, R, t = rig.K, rig.R, rig.t
     dist = rig.dist if settings.undistort else np.zeros_like(rig.dist)
     projections = camera_model.projection_matrices(K, R, t)
-    corner_camera = np.repeat(rows.camera, CORNERS_PER_MARKER)
-    undistorted = camera_model.undistort_points(rows.corners.reshape(-1, 1, 2), K[corner_camera], dist[corner_camera],
-                                                output="pixels").reshape(-1, CORNERS_PER_MARKER, 2)
-    centre = undistorted.mean(axis=1)  # NaN when a corner is missing: such a detection joins no cluster
     frames, frame_of_row = np.unique(rows.frame, return_inverse=True)
+    order = np.argsort(frame_of_row.ravel(), kind="stable")
+    bounds = np.searchsorted(frame_of_row.ravel()[order], np.arange(frames.size + 1))
     for f, frame in enumerate(frames):
-        in_frame = np.flatnonzero(frame_of_row.ravel() == f)
+        in_frame = order[bounds[f]:bounds[f + 1]]
+        # undistorted a frame at a time: the Newton iterations' temporaries of a whole paper-size chunk
+        # (64 frames, 4.7 M corners) are ~1.5 GB
+        corner_camera = np.repeat(rows.camera[in_frame], CORNERS_PER_MARKER)
+        undistorted = camera_model.undistort_points(rows.corners[in_frame].reshape(-1, 1, 2), K[corner_camera],
+                                                    dist[corner_camera], output="pixels")
+        centre = undistorted.reshape(-1, CORNERS_PER_MARKER, 2).mean(axis=1)  # NaN when a corner is missing:
+        # such a detection joins no cluster
         ids, group = np.unique(rows.marker_id[in_frame], return_inverse=True)
         group = group.ravel()
         first_row = in_frame[np.unique(group, return_index=True)[1]]
-        result = assign_instances(projections, centre[in_frame], rows.camera[in_frame], group,
+        result = assign_instances(projections, centre, rows.camera[in_frame], group,
                                   priors[first_row], gate_px=settings.gate_px, min_views=settings.min_views,
                                   max_prior_distance=settings.max_prior_distance_m,
                                   instance_count=copies[first_row], seed=int(frame))
@@ -540,6 +543,9 @@ def instance_priors(reference: np.ndarray, current: np.ndarray, frame: np.ndarra
     targets found, over the corners present in both (at least 3), carries m's reference centroid into
     frame f. Skin moves almost rigidly over a few centimetres, so this lands within millimetres to a
     few centimetres of the copy, far nearer than the other copies of its id.
+    Every row of one (frame, id) asks for the same copies (a paper-size chunk has ~10 rows per
+    (frame, id) and 3 copies each), so each distinct (frame, copy) is fitted once and shared: the
+    fits' temporaries are (distinct queries, 4 k, 3), not (R x I, 4 k, 3) (2 GB a 64-frame chunk).
     """
     if neighbours is None:
         neighbours = reference_neighbours(reference, suit, k)
@@ -549,14 +555,30 @@ def instance_priors(reference: np.ndarray, current: np.ndarray, frame: np.ndarra
     query_row, query_instance = np.nonzero(candidates >= 0)
     if query_row.size == 0:
         return result
-    target_marker = candidates[query_row, query_instance]
+    n_markers = neighbours.shape[0]
+    query_key = np.asarray(frame, dtype=np.int64)[query_row] * n_markers + candidates[query_row, query_instance]
+    distinct, of_query = np.unique(query_key, return_inverse=True)
+    predicted = np.empty((distinct.size, 3))
+    for start in range(0, distinct.size, _PRIOR_FITS_PER_BLOCK):
+        block = distinct[start:start + _PRIOR_FITS_PER_BLOCK]
+        predicted[start:start + block.size] = _rigid_predictions(reference, current, block // n_markers,
+                                                                 block % n_markers, neighbours)
+    result[query_row, query_instance] = predicted[of_query.ravel()]
+    return result
+
+
+def _rigid_predictions(reference: np.ndarray, current: np.ndarray, query_frame: np.ndarray,
+                       target_marker: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
+    """reference (L, 3); current (F, L, 3); query_frame, target_marker: (Q,) int; neighbours (M, k) ->
+    (Q, 3) the reference centroid of each target marker carried into its frame by the rigid fit of its
+    neighbours (see `instance_priors`), NaN where fewer than 3 corners are in both."""
     # landmarks of the neighbours: (Q, k * 4)
     neighbour = neighbours[target_marker]  # (Q, k)
     landmark = (CORNERS_PER_MARKER * np.maximum(neighbour, 0))[:, :, None] + np.arange(CORNERS_PER_MARKER)
     landmark = landmark.reshape(neighbour.shape[0], -1)
     exists = np.repeat(neighbour >= 0, CORNERS_PER_MARKER, axis=1)
     source = reference[landmark]  # (Q, n, 3)
-    target = current[frame[query_row][:, None], landmark]
+    target = current[query_frame[:, None], landmark]
     weight = (exists & np.all(np.isfinite(source), axis=2) & np.all(np.isfinite(target), axis=2)).astype(np.float64)
     source = np.where(weight[..., None] > 0, source, 0.0)
     target = np.where(weight[..., None] > 0, target, 0.0)
@@ -577,8 +599,7 @@ def instance_priors(reference: np.ndarray, current: np.ndarray, frame: np.ndarra
     centroid = marker_centroids(reference)[target_marker]
     predicted = np.einsum("qij,qj->qi", rotation, centroid - source_mean) + target_mean
     predicted[~enough | ~np.all(np.isfinite(predicted), axis=1)] = np.nan
-    result[query_row, query_instance] = predicted
-    return result
+    return predicted
 
 
 # --- 3D refinement of tracks (supplementary, "Marker Refinement") ---------------------------------

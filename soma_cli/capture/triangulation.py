@@ -42,6 +42,7 @@ DEFAULT_HYPOTHESIS_VIEWS = 8
 # of the depth (metres), so 1 um is far inside its linear range and far above rounding.
 JACOBIAN_STEP_M = 1e-6
 _DLT_BLOCK_ROWS = 1 << 21  # rows (views x points) per step of `_solve_dlt`: temporaries stay ~100 MB
+_SLOT_ERRORS_PER_BLOCK = 1 << 20  # (slot, candidate) pairs per step of `_slot_errors`: ~25 MB a temporary
 
 
 # --- checks -------------------------------------------------------------------------------------
@@ -86,49 +87,74 @@ def observed_views(points2d: np.ndarray) -> np.ndarray:
 
 
 def _solve_dlt(projections: np.ndarray, points2d: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Weighted DLT for points that each have their own views.
+    """Weighted DLT for points that each have their own cameras.
 
-    projections: (V, N, 3, 4) or (V, 1, 3, 4) (the same cameras for every point); points2d: (V, N, 2)
-    with no NaN where weights > 0; weights: (V, N), 0 = view not used -> (N, 3).
+    projections: (V, N, 3, 4); points2d: (V, N, 2) with no NaN where weights > 0; weights: (V, N),
+    0 = view not used -> (N, 3).
     Each view gives the rows w (x P_3 - P_1) and w (y P_3 - P_2) of A, so A X = 0 for the homogeneous
     point X. The minimiser of |A X| with |X| = 1 is the eigenvector of the smallest eigenvalue of the
     4x4 normal matrix A^T A (`_smallest_eigenvectors`), in blocks of points so the temporaries stay
-    bounded. A solution at infinity (|X_4| tiny) is NaN.
-    With the same cameras for every point, A^T A is not built from the rows: one view adds
-        w^2 [(x^2 + y^2) P_3 P_3^T - x (P_3 P_1^T + P_1 P_3^T) - y (P_3 P_2^T + P_2 P_3^T) + P_1 P_1^T + P_2 P_2^T],
-    four constant 4x4 matrices per camera weighted by (w^2 (x^2 + y^2), -w^2 x, -w^2 y, w^2), so all
-    the normal matrices are one (N, 4V) x (4V, 16) matrix product.
+    bounded. A solution at infinity (|X_4| tiny) is NaN. (Points seen by cameras of one rig go
+    through `_solve_dlt_views`, which needs no per-view projection matrices.)
     """
     n_views, n_points = points2d.shape[:2]
     points = np.empty((n_points, 3))
-    shared = projections.shape[1] == 1
-    if shared:
-        P = projections[:, 0]
-        P1, P2, P3 = P[:, 0, :], P[:, 1, :], P[:, 2, :]
-        outer = lambda a, b: a[:, :, None] * b[:, None, :]  # noqa: E731 - (V, 4) x (V, 4) -> (V, 4, 4)
-        basis = np.stack([outer(P3, P3), -(outer(P3, P1) + outer(P1, P3)), -(outer(P3, P2) + outer(P2, P3)),
-                          outer(P1, P1) + outer(P2, P2)], axis=1).reshape(4 * n_views, 16)  # (4V, 16)
     block = max(1, _DLT_BLOCK_ROWS // max(n_views, 1))
     for start in range(0, n_points, block):
         stop = min(n_points, start + block)
         w = weights[:, start:stop, None]
         x = np.where(w > 0, points2d[:, start:stop], 0.0)
-        if shared:
-            w2 = w[..., 0] ** 2  # (V, n)
-            features = np.stack([w2 * (x[..., 0] ** 2 + x[..., 1] ** 2), w2 * x[..., 0], w2 * x[..., 1], w2], axis=2)
-            normal = (features.transpose(1, 0, 2).reshape(stop - start, 4 * n_views) @ basis).reshape(-1, 4, 4)
-        else:
-            P = projections[:, start:stop]
-            rows_x = (x[..., 0:1] * P[..., 2, :] - P[..., 0, :]) * w  # (V, n, 4)
-            rows_y = (x[..., 1:2] * P[..., 2, :] - P[..., 1, :]) * w
-            rows = np.concatenate([rows_x, rows_y], axis=0).transpose(1, 0, 2)  # (n, 2V, 4)
-            normal = np.matmul(rows.transpose(0, 2, 1), rows)  # (n, 4, 4)
-        homogeneous = _smallest_eigenvectors(normal)
-        h = homogeneous[:, 3:4]
-        scale = np.max(np.abs(homogeneous), axis=1, keepdims=True)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            points[start:stop] = np.where(np.abs(h) > 1e-12 * scale, homogeneous[:, :3] / h, np.nan)
+        P = projections[:, start:stop]
+        rows_x = (x[..., 0:1] * P[..., 2, :] - P[..., 0, :]) * w  # (V, n, 4)
+        rows_y = (x[..., 1:2] * P[..., 2, :] - P[..., 1, :]) * w
+        rows = np.concatenate([rows_x, rows_y], axis=0).transpose(1, 0, 2)  # (n, 2V, 4)
+        points[start:stop] = _dehomogenise(_smallest_eigenvectors(np.matmul(rows.transpose(0, 2, 1), rows)))
     return points
+
+
+def _dehomogenise(homogeneous: np.ndarray) -> np.ndarray:
+    """(n, 4) -> (n, 3), NaN for a point at infinity (|X_4| tiny against the largest component)."""
+    h = homogeneous[:, 3:4]
+    scale = np.max(np.abs(homogeneous), axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(np.abs(h) > 1e-12 * scale, homogeneous[:, :3] / h, np.nan)
+
+
+def _dlt_basis(projections: np.ndarray) -> np.ndarray:
+    """projections: (C, 3, 4) -> (4 C, 16): row 4 c + i is the i-th constant 4x4 matrix of camera c (see
+    `_solve_dlt_views`), flattened."""
+    P1, P2, P3 = projections[:, 0, :], projections[:, 1, :], projections[:, 2, :]
+    outer = lambda a, b: a[:, :, None] * b[:, None, :]  # noqa: E731 - (C, 4) x (C, 4) -> (C, 4, 4)
+    return np.stack([outer(P3, P3), -(outer(P3, P1) + outer(P1, P3)), -(outer(P3, P2) + outer(P2, P3)),
+                     outer(P1, P1) + outer(P2, P2)], axis=1).reshape(4 * projections.shape[0], 16)
+
+
+def _solve_dlt_views(basis: np.ndarray, point: np.ndarray, camera: np.ndarray, xy: np.ndarray, weight: np.ndarray,
+                     n_points: int) -> np.ndarray:
+    """Weighted DLT of points given as lists of views of one rig.
+
+    basis: `_dlt_basis` of the rig's (C, 3, 4) projections; point: (V,) int in [0, n_points), sorted
+    ascending; camera: (V,) int; xy: (V, 2), finite where weight > 0; weight: (V,) >= 0, 0 = view not
+    used -> (n_points, 3), NaN at infinity (every point needs views of weight > 0).
+    One view adds to the normal matrix A^T A of `_solve_dlt`
+        w^2 [(x^2 + y^2) P_3 P_3^T - x (P_3 P_1^T + P_1 P_3^T) - y (P_3 P_2^T + P_2 P_3^T) + P_1 P_1^T + P_2 P_2^T],
+    four constant 4x4 matrices of its camera weighted by (w^2 (x^2 + y^2), -w^2 x, -w^2 y, w^2). So all
+    the normal matrices are one product of a sparse (n_points, 4 C) matrix, four entries per view, with
+    the dense (4 C, 16) basis: the work and memory go with the views, not with points x cameras (a
+    point of a 120-camera rig has ~10 views).
+    """
+    if n_points == 0:
+        return np.empty((0, 3))
+    from scipy.sparse import csr_array
+
+    seen = weight > 0
+    point, camera, xy, w2 = point[seen], camera[seen], xy[seen], weight[seen] ** 2
+    x, y = xy[:, 0], xy[:, 1]
+    features = np.stack([w2 * (x ** 2 + y ** 2), w2 * x, w2 * y, w2], axis=1)  # (V, 4)
+    columns = (4 * camera)[:, None] + np.arange(4)
+    row_starts = np.r_[0, np.cumsum(4 * np.bincount(point, minlength=n_points))]
+    design = csr_array((features.ravel(), columns.ravel(), row_starts), shape=(n_points, basis.shape[0]))
+    return _dehomogenise(_smallest_eigenvectors((design @ basis).reshape(n_points, 4, 4)))
 
 
 def _smallest_eigenvectors(normal: np.ndarray) -> np.ndarray:
@@ -198,17 +224,18 @@ def triangulate_dlt(
     w_j (x_j P_j3 - P_j1) and w_j (y_j P_j3 - P_j2) (P_ji = row i of P_j): so a weight scales a camera's
     algebraic residual, as in Pose2Sim's score-weighted triangulation, and equal weights give exactly
     the unweighted solution. The minimiser is the eigenvector of the smallest eigenvalue of the 4x4
-    matrix A^T A (batched `eigh`), then X[:3] / X[3].
+    matrix A^T A (`_solve_dlt_views`), then X[:3] / X[3].
     """
     projections = _check_projections(projections)
     points2d = _check_points2d(points2d, projections.shape[0])
     _check_min_views(min_views)
     weights = _check_weights(weights, points2d.shape[:2])
-    weights = np.where(observed_views(points2d), weights, 0.0)
+    seen = observed_views(points2d) & (weights > 0)
     points = np.full((points2d.shape[1], 3), np.nan)
-    enough = np.count_nonzero(weights > 0, axis=0) >= min_views
-    if enough.any():
-        points[enough] = _solve_dlt(projections[:, None], points2d[:, enough], weights[:, enough])
+    enough = np.flatnonzero(np.count_nonzero(seen, axis=0) >= min_views)
+    point, camera = np.nonzero(seen[:, enough].T)
+    points[enough] = _solve_dlt_views(_dlt_basis(projections), point, camera, points2d[camera, enough[point]],
+                                      weights[camera, enough[point]], enough.size)
     return points
 
 
@@ -246,21 +273,14 @@ class Triangulation:
 
     points: (N, 3) (NaN = not triangulated); rms_error: (N,) root-mean-square reprojection error over
     the used views (the units of the 2D points; NaN where not triangulated); n_views: (N,) int views
-    used (0 where not triangulated); used: (C, N) bool the view set V of Eq. (1).
+    used (0 where not triangulated); used: the view set V of Eq. (1), (C, N) bool from the functions
+    taking (C, N, 2) arrays, (V,) bool (one per given view) from those taking lists of views.
     """
 
     points: np.ndarray
     rms_error: np.ndarray
     n_views: np.ndarray
     used: np.ndarray
-
-
-def _rms_over_used(errors: np.ndarray, used: np.ndarray) -> np.ndarray:
-    """errors: (C, N); used: (C, N) -> (N,) RMS over used views (NaN where none)."""
-    n = np.count_nonzero(used, axis=0)
-    squared = np.sum(np.where(used, errors, 0.0) ** 2, axis=0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(n > 0, np.sqrt(squared / np.maximum(n, 1)), np.nan)
 
 
 def triangulate_robust(
@@ -276,7 +296,71 @@ def triangulate_robust(
 
     projections: (C, 3, 4); points2d: (C, N, 2) undistorted coordinates consistent with P, NaN = not
     seen; weights: (C, N) or None; gate_px: largest accepted reprojection error (units of points2d:
-    pixels for P = K [R | t]); min_views >= 2; passes >= 0; hypothesis_views >= 2 -> Triangulation.
+    pixels for P = K [R | t]); min_views >= 2; passes >= 0; hypothesis_views >= 2 -> Triangulation
+    with used (C, N). The (C, N, 2) form of `triangulate_robust_views` (the method is described there).
+    """
+    projections = _check_projections(projections)
+    points2d = _check_points2d(points2d, projections.shape[0])
+    weights = _check_weights(weights, points2d.shape[:2])
+    seen = observed_views(points2d) & (weights > 0)
+    point, camera = np.nonzero(seen.T)
+    result = triangulate_robust_views(projections, point, camera, points2d[camera, point], points2d.shape[1],
+                                      weights[camera, point], gate_px, min_views, passes, hypothesis_views)
+    used = np.zeros(seen.shape, dtype=bool)
+    used[camera, point] = result.used
+    return Triangulation(result.points, result.rms_error, result.n_views, used)
+
+
+def _check_view_lists(point: np.ndarray, camera: np.ndarray, xy: np.ndarray, n_points: int, n_cameras: int,
+                      weights: np.ndarray | None):
+    """The lists of views as arrays -> (point, camera, xy, weights, seen, order): `order` sorts the
+    views by (point, camera); seen: (V,) finite xy and weight > 0. ValueError for wrong shapes, indices
+    out of range or two views of one point by one camera (a bug in the caller)."""
+    point = np.asarray(point, dtype=np.int64)
+    camera = np.asarray(camera, dtype=np.int64)
+    xy = np.asarray(xy, dtype=np.float64)
+    n_views = point.shape[0] if point.ndim == 1 else -1
+    if point.ndim != 1 or camera.shape != (n_views,) or xy.shape != (n_views, 2):
+        raise ValueError(f"point and camera must be (V,), the 2D points (V, 2); got {point.shape}, {camera.shape}, "
+                         f"{xy.shape}")
+    if n_views and (point.min() < 0 or point.max() >= n_points or camera.min() < 0 or camera.max() >= n_cameras):
+        raise ValueError(f"point indices must be in [0, {n_points}) and camera indices in [0, {n_cameras})")
+    if weights is None:
+        weights = np.ones(n_views)
+    weights = np.asarray(weights, dtype=np.float64)
+    if weights.shape != (n_views,):
+        raise ValueError(f"weights must be (V,) = ({n_views},), got {weights.shape}")
+    if np.any(weights < 0):
+        raise ValueError("weights must be >= 0 (0 or NaN = do not use the view)")
+    weights = np.where(np.isfinite(weights), weights, 0.0)
+    order = np.lexsort((camera, point))
+    if np.any((point[order][1:] == point[order][:-1]) & (camera[order][1:] == camera[order][:-1])):
+        raise ValueError("a camera has two views of one point")
+    seen = np.all(np.isfinite(xy), axis=1) & (weights > 0)
+    return point, camera, xy, weights, seen, order
+
+
+def triangulate_robust_views(
+    projections: np.ndarray,
+    point: np.ndarray,
+    camera: np.ndarray,
+    points2d: np.ndarray,
+    n_points: int,
+    weights: np.ndarray | None = None,
+    gate_px: float = DEFAULT_GATE_PX,
+    min_views: int = DEFAULT_MIN_VIEWS,
+    passes: int = DEFAULT_REJECTION_PASSES,
+    hypothesis_views: int = DEFAULT_HYPOTHESIS_VIEWS,
+) -> Triangulation:
+    """DLT triangulation that rejects views inconsistent with the others, on lists of views.
+
+    projections: (C, 3, 4); point: (V,) int in [0, n_points), camera: (V,) int in [0, C): view v is
+    camera[v] seeing point[v] at points2d[v] ((V, 2) undistorted coordinates consistent with P, NaN =
+    not seen), in any order, at most one view per (point, camera); weights: (V,) or None; gate_px:
+    largest accepted reprojection error (units of points2d: pixels for P = K [R | t]); min_views >= 2;
+    passes >= 0; hypothesis_views >= 2 -> Triangulation with used (V,).
+    Lists rather than (C, N, 2) arrays: a marker of a 120-camera rig is seen by ~10 cameras, so the
+    arrays would be ~90% NaN, and every step below would pay for the cameras that do not see the point.
 
     A wrong 2D point (a misread marker id puts a detection of id X where another marker is; a false
     detection) disagrees with the other views. Method:
@@ -288,17 +372,19 @@ def triangulate_robust(
        a good view looks worst, and then step 2 ends on a small wrong view set that happens to agree
        (measured: 5% of the points lost or wrong with 5% gross outliers). Candidates: the midpoint of
        the two viewing rays of every pair of distinct cameras among `hypothesis_views` of the point's
-       seen views (all of them when there are fewer; otherwise a random subset, fixed seed), and
-       step 2's result. The candidate with the smallest truncated error sum(min(e^2, gate^2)) over
-       all seen views (MSAC: the largest consistent view set) wins; its views within the gate become the used views (if at
-       least min_views), DLT, and the views within the gate of that point once more, DLT.
+       seen views (all of them when there are fewer; otherwise a random subset, drawn once per call
+       with seed 0 for all the call's points that failed step 1, in camera order), and step 2's
+       result. The candidate with the smallest truncated error sum(min(e^2, gate^2)) over all seen
+       views (MSAC: the largest consistent view set) wins; its views within the gate become the used
+       views (if at least min_views), DLT, and the views within the gate of that point once more, DLT.
     4. Final gate: drop every remaining view with an error > gate_px, redo the DLT of the points that
        lost a view, and drop the point (NaN, no used views) if fewer than `min_views` views remain or
        a remaining view still exceeds the gate. With two views nothing tells which of them is wrong,
        so a two-view point that fails the gate is dropped, never guessed.
     """
     projections = _check_projections(projections)
-    points2d = _check_points2d(points2d, projections.shape[0])
+    point, camera, points2d, weights, seen, order = _check_view_lists(point, camera, points2d, n_points,
+                                                                      projections.shape[0], weights)
     _check_min_views(min_views)
     if not gate_px > 0:
         raise ValueError(f"gate_px must be > 0, got {gate_px}")
@@ -306,105 +392,144 @@ def triangulate_robust(
         raise ValueError(f"passes must be >= 0, got {passes}")
     if hypothesis_views < 2:
         raise ValueError(f"hypothesis_views must be >= 2, got {hypothesis_views}")
-    weights = _check_weights(weights, points2d.shape[:2])
-    seen = observed_views(points2d) & (weights > 0)
-    used = seen.copy()
-    n_cameras, n_points = used.shape
-    all_projections = projections[:, None]
+    order = order[seen[order]]
+    points, errors, used = _robust_views(projections, point[order], camera[order], points2d[order], weights[order],
+                                         n_points, gate_px, min_views, passes, hypothesis_views)
+    used_views = np.zeros(point.size, dtype=bool)
+    used_views[order] = used
+    n_used = np.bincount(point[order][used], minlength=n_points)
+    squared = np.bincount(point[order], weights=np.where(used, errors, 0.0) ** 2, minlength=n_points)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rms = np.where(n_used > 0, np.sqrt(squared / np.maximum(n_used, 1)), np.nan)
+    return Triangulation(points=points, rms_error=rms, n_views=n_used, used=used_views)
+
+
+def _robust_views(projections: np.ndarray, point: np.ndarray, camera: np.ndarray, points2d: np.ndarray,
+                  weights: np.ndarray, n_points: int, gate_px: float, min_views: int, passes: int,
+                  hypothesis_views: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The steps of `triangulate_robust_views` on seen views sorted by (point, camera): point, camera
+    (V,) int, points2d (V, 2), weights (V,) > 0 -> (points (N, 3), errors (V,) reprojection error of
+    each view from its point's last solve (NaN where never solved), used (V,) bool)."""
+    basis = _dlt_basis(projections)
+    used = np.ones(point.size, dtype=bool)
+    points = np.full((n_points, 3), np.nan)
+    errors = np.full(point.size, np.nan)
+
+    def views_of(index: np.ndarray) -> np.ndarray:
+        """Positions of the views of the points `index` (sorted), in view order."""
+        chosen = np.zeros(n_points, dtype=bool)
+        chosen[index] = True
+        return np.flatnonzero(chosen[point])
 
     def solve(index: np.ndarray) -> None:
-        """Redo DLT and errors of the points `index` with their current `used` views."""
-        w = np.where(used[:, index], weights[:, index], 0.0)
-        points[index] = _solve_dlt(all_projections, points2d[:, index], w)
-        errors[:, index] = _reprojection_errors(all_projections, points[index], points2d[:, index])
+        """Redo DLT and errors of the points `index` (sorted) with their current `used` views."""
+        if index.size == 0:
+            return
+        views = views_of(index)
+        w = np.where(used[views], weights[views], 0.0)
+        points[index] = _solve_dlt_views(basis, np.searchsorted(index, point[views]), camera[views],
+                                         points2d[views], w, index.size)
+        errors[views] = _view_errors(projections, camera[views], points[point[views]], points2d[views])
+
+    def per_point(mask: np.ndarray) -> np.ndarray:
+        """(V,) bool -> (N,) int how many of each point's views are in `mask`."""
+        return np.bincount(point[mask], minlength=n_points)
 
     def beyond_gate(index: np.ndarray) -> np.ndarray:
         """(len(index),) True where a used view's error exceeds the gate (NaN counts as beyond)."""
-        return np.any(used[:, index] & ~(errors[:, index] <= gate_px), axis=0)
+        return per_point(used & ~(errors <= gate_px))[index] > 0
 
-    points = np.full((n_points, 3), np.nan)
-    errors = np.full((n_cameras, n_points), np.nan)
-    active = np.flatnonzero(np.count_nonzero(used, axis=0) >= min_views)
+    active = np.flatnonzero(per_point(used) >= min_views)
     solve(active)
 
     # 2. drop the worst view while it is beyond the gate
     suspects = active[beyond_gate(active)]
     remaining = suspects
     for _ in range(passes):
-        sub_errors = np.where(used[:, remaining], np.nan_to_num(errors[:, remaining], nan=np.inf), -np.inf)
-        worst = np.argmax(sub_errors, axis=0)
-        bad = (sub_errors[worst, np.arange(remaining.size)] > gate_px) \
-            & (np.count_nonzero(used[:, remaining], axis=0) > min_views)
+        if remaining.size == 0:
+            break
+        views = views_of(remaining)
+        starts = np.flatnonzero(np.r_[True, point[views][1:] != point[views][:-1]])  # each has used views
+        score = np.where(used[views], np.nan_to_num(errors[views], nan=np.inf), -np.inf)
+        worst_error = np.maximum.reduceat(score, starts)
+        is_worst = score == np.repeat(worst_error, np.diff(np.r_[starts, views.size]))
+        worst = views[np.minimum.reduceat(np.where(is_worst, np.arange(views.size), views.size), starts)]
+        bad = (worst_error > gate_px) & (np.add.reduceat(used[views].astype(np.int64), starts) > min_views)
         if not bad.any():
             break
-        index = remaining[bad]
-        used[worst[bad], index] = False
-        solve(index)
+        used[worst[bad]] = False
+        solve(remaining[bad])
         remaining = remaining[beyond_gate(remaining)]
 
     # 3. hypothesise and verify every point that failed the first gate
     if suspects.size:
-        slot_camera, slot_valid = _compact_views(seen[:, suspects])
-        slot_points = points2d[slot_camera, suspects[:, None]]
+        views = views_of(suspects)
+        group = np.searchsorted(suspects, point[views])
+        counts = np.bincount(group, minlength=suspects.size)
+        slot_view = np.full((suspects.size, max(int(counts.max()), 1)), -1)
+        slot_view[group, np.arange(views.size) - (np.cumsum(counts) - counts)[group]] = views
+        slot_valid = slot_view >= 0
+        slot_camera = np.where(slot_valid, camera[slot_view], 0)
+        slot_points = np.where(slot_valid[..., None], points2d[slot_view], np.nan)
         rng = np.random.default_rng(0)
         candidate, _ = _best_pair_candidate(projections, slot_camera, slot_points, slot_valid, gate_px,
                                             hypothesis_views, rng, extra_candidates=points[suspects])
         for _ in range(2):
-            slot_errors = _slot_errors(projections, slot_camera, slot_points, candidate[:, None, :])[:, 0, :]
+            slot_errors = _slot_errors(projections, slot_camera, slot_points, candidate[:, None, :],
+                                       slot_valid)[:, 0, :]
             inliers = slot_valid & (slot_errors <= gate_px)
             found = np.count_nonzero(inliers, axis=1) >= min_views
             index = suspects[found]
-            used[:, index] = False
-            g, s = np.nonzero(inliers[found])
-            used[slot_camera[found][g, s], index[g]] = True
+            used[views_of(index)] = False
+            used[slot_view[found][inliers[found]]] = True
             solve(index)
             candidate = points[suspects]
 
     # 4. final gate
     beyond = used & ~(errors <= gate_px)
-    lost = np.flatnonzero(beyond.any(axis=0))
+    lost = np.flatnonzero(per_point(beyond) > 0)
     used[beyond] = False
-    index = lost[np.count_nonzero(used[:, lost], axis=0) >= min_views]
-    solve(index)
-    failed = np.count_nonzero(used, axis=0) < min_views
-    failed |= np.any(used & ~(errors <= gate_px), axis=0)
+    solve(lost[per_point(used)[lost] >= min_views])
+    failed = per_point(used) < min_views
+    failed |= per_point(used & ~(errors <= gate_px)) > 0
     failed |= ~np.all(np.isfinite(points), axis=1)
-    used[:, failed] = False
+    used &= ~failed[point]
     points[failed] = np.nan
-    n_views = np.count_nonzero(used, axis=0)
-    return Triangulation(points=points, rms_error=_rms_over_used(errors, used), n_views=n_views, used=used)
+    return points, errors, used
 
 
-def _compact_views(seen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """seen: (C, G) bool -> slot_camera (G, S) int, slot_valid (G, S) bool: each point's seen cameras
-    first, S = the largest number of seen views (padding slots repeat a camera and are not valid)."""
-    order = np.argsort(~seen.T, axis=1, kind="stable")
-    n_slots = max(int(np.count_nonzero(seen, axis=0).max(initial=0)), 1)
-    slot_camera = order[:, :n_slots]
-    slot_valid = np.take_along_axis(seen.T, slot_camera, axis=1)
-    return slot_camera, slot_valid
+def _view_errors(projections: np.ndarray, camera: np.ndarray, points3d: np.ndarray, points2d: np.ndarray
+                 ) -> np.ndarray:
+    """Reprojection error of each view: projections (C, 3, 4); camera (V,) int; points3d (V, 3) the
+    view's point; points2d (V, 2) -> (V,), NaN where a point is missing, +inf behind the camera."""
+    return _reprojection_errors(projections[camera][None], points3d, points2d[None])[0]
 
 
 # --- hypothesise-and-verify over view pairs (robust triangulation, duplicate ids) ----------------
 
 
 def _slot_errors(projections: np.ndarray, slot_camera: np.ndarray, slot_points: np.ndarray,
-                 candidates: np.ndarray) -> np.ndarray:
-    """Reprojection errors of candidates in every slot of their group.
+                 candidates: np.ndarray, needed: np.ndarray) -> np.ndarray:
+    """Reprojection errors of candidates in the slots of their group.
 
-    projections: (C, 3, 4); slot_camera: (G, S) int; slot_points: (G, S, 2); candidates: (G, Q, 3)
-    -> (G, Q, S), inf behind the camera. The loop runs over slots (a few dozen at most), so no
-    (G, S, 3, 4) gather of projection matrices is ever stored.
+    projections: (C, 3, 4); slot_camera: (G, S) int; slot_points: (G, S, 2); candidates: (G, Q, 3);
+    needed: (G, S) bool the slots whose errors are wanted -> (G, Q, S), inf behind the camera and in
+    the slots not needed. Only the needed slots are computed: a group's slots are padded to the largest
+    group's (at the paper's size a repeated id's groups hold 2-60 detections), in blocks of
+    _SLOT_ERRORS_PER_BLOCK (slot, candidate) pairs so that no (G, S, 3, 4) gather is stored.
     """
     n_groups, n_candidates, _ = candidates.shape
-    errors = np.empty((n_groups, n_candidates, slot_camera.shape[1]))
-    x, y, z = candidates[..., 0], candidates[..., 1], candidates[..., 2]  # (G, Q) each
-    for s in range(slot_camera.shape[1]):
-        P = projections[slot_camera[:, s]][:, None]  # (G, 1, 3, 4), broadcast over candidates
+    errors = np.full((n_groups, n_candidates, slot_camera.shape[1]), np.inf)
+    group, slot = np.nonzero(needed)
+    block = max(1, _SLOT_ERRORS_PER_BLOCK // max(n_candidates, 1))
+    for start in range(0, group.size, block):
+        g, s = group[start:start + block], slot[start:start + block]
+        P = projections[slot_camera[g, s]][:, None]  # (n, 1, 3, 4), broadcast over candidates
+        x, y, z = candidates[g, :, 0], candidates[g, :, 1], candidates[g, :, 2]  # (n, Q) each
         u, v, depth = (P[..., i, 0] * x + P[..., i, 1] * y + P[..., i, 2] * z + P[..., i, 3] for i in range(3))
         with np.errstate(divide="ignore", invalid="ignore"):
-            e = np.hypot(u / depth - slot_points[:, None, s, 0], v / depth - slot_points[:, None, s, 1])
-        errors[:, :, s] = np.where(depth > 0, e, np.inf)
+            e = np.hypot(u / depth - slot_points[g, s, 0][:, None], v / depth - slot_points[g, s, 1][:, None])
+        errors[g, :, s] = np.where(depth > 0, e, np.inf)
     return errors
 
 
@@ -469,7 +594,7 @@ def _best_pair_candidate(projections: np.ndarray, slot_camera: np.ndarray, slot_
     if extra_candidates is not None:
         candidates = np.concatenate([candidates, extra_candidates[:, None, :]], axis=1)
         pair_ok = np.concatenate([pair_ok, np.all(np.isfinite(extra_candidates), axis=1)[:, None]], axis=1)
-    errors = _slot_errors(projections, slot_camera, slot_points, candidates)  # (G, Q, S)
+    errors = _slot_errors(projections, slot_camera, slot_points, candidates, available)  # (G, Q, S)
     truncated = np.minimum(np.nan_to_num(errors, nan=np.inf), gate_px) ** 2
     score = np.where(pair_ok, np.sum(np.where(available[:, None, :], truncated, 0.0), axis=2), np.inf)
     best = np.argmin(score, axis=1)
@@ -525,16 +650,25 @@ def refine_reprojection(
     if iterations < 0:
         raise ValueError(f"iterations must be >= 0, got {iterations}")
 
-    used = used & observed_views(pixels)
+    point, camera = np.nonzero((used & observed_views(pixels)).T)
+    return _refine_views(points3d, point, camera, pixels[camera, point], (K, dist, R, t), iterations)
+
+
+def _refine_views(points3d: np.ndarray, point: np.ndarray, camera: np.ndarray, pixels: np.ndarray, rig: tuple,
+                  iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """`refine_reprojection` on lists of the used views: points3d (N, 3); point (V,) int sorted by
+    (point, camera), camera (V,) int, pixels (V, 2) distorted, finite; rig: (K, dist (C, 8), R, t)
+    -> (points (N, 3), rms_error (N,))."""
+    n_points = points3d.shape[0]
     refined = points3d.copy()
     rms = np.full(n_points, np.nan)
-    candidates = np.flatnonzero((np.count_nonzero(used, axis=0) >= 2) & np.all(np.isfinite(points3d), axis=1))
+    refinable = (np.bincount(point, minlength=n_points) >= 2) & np.all(np.isfinite(points3d), axis=1)
+    candidates = np.flatnonzero(refinable)
     if candidates.size == 0:
         return refined, rms
     # views in point-major order, so each point's views are one contiguous segment
-    point_of_view, camera_of_view = np.nonzero(used[:, candidates].T)
-    views = _ViewSet(point_of_view, camera_of_view, pixels[camera_of_view, candidates[point_of_view]],
-                     K, dist, R, t)
+    views = np.flatnonzero(refinable[point])
+    views = _ViewSet(np.searchsorted(candidates, point[views]), camera[views], pixels[views], *rig)
     current = refined[candidates]
     residual = views.residuals(current)
     current_cost = views.cost(residual)
@@ -546,12 +680,10 @@ def refine_reprojection(
             break
         sub = views.subset(moving)
         p, r = current[moving], residual[sub.view_index]
-        # 1. Jacobian (V, 2, 3) by forward differences through the camera model
-        jacobian = np.empty(r.shape + (3,))
-        for axis in range(3):
-            step = np.zeros(3)
-            step[axis] = JACOBIAN_STEP_M
-            jacobian[:, :, axis] = (sub.residuals(p + step) - r) / JACOBIAN_STEP_M
+        # 1. Jacobian (V, 2, 3) by forward differences through the camera model, the three steps projected
+        # in one call
+        shifted = sub.residuals(p[:, None, :] + JACOBIAN_STEP_M * np.eye(3))  # (V, 3 steps, 2)
+        jacobian = ((shifted - r[:, None, :]) / JACOBIAN_STEP_M).transpose(0, 2, 1)
         # 2. damped normal equations per point
         hessian = sub.sum(np.einsum("vki,vkj->vij", jacobian, jacobian))  # (M, 3, 3)
         gradient = sub.sum(np.einsum("vki,vk->vi", jacobian, r))  # (M, 3)
@@ -608,10 +740,13 @@ class _ViewSet:
                         *self.rig, view_index=self.view_index[views])
 
     def residuals(self, points: np.ndarray) -> np.ndarray:
-        """points: (M, 3) -> (V, 2) projection minus observation, distorted pixels."""
-        projected = camera_model.project(points[self.point_of_view][:, None, :], self.view_K, self.view_dist,
-                                         self.view_R, self.view_t)[:, 0, :]
-        return projected - self.observed
+        """points: (M, 3) -> (V, 2), or (M, Q, 3) -> (V, Q, 2): projection minus observation, distorted
+        pixels."""
+        several = points.ndim == 3
+        per_view = points[self.point_of_view] if several else points[self.point_of_view][:, None, :]
+        projected = camera_model.project(per_view, self.view_K, self.view_dist, self.view_R, self.view_t)
+        residual = projected - self.observed[:, None, :]
+        return residual if several else residual[:, 0, :]
 
     def sum(self, per_view: np.ndarray) -> np.ndarray:
         """(V, ...) -> (M, ...) sums over each point's views."""
@@ -637,15 +772,68 @@ def triangulate_views(
     """Eq. (1) for distorted pixel detections of a calibrated rig: undistort, robust DLT, refine.
 
     pixels: (C, N, 2) distorted pixels (NaN = not seen); K (C, 3, 3), dist (C, k), R (C, 3, 3),
-    t (C, 3); weights (C, N) or None -> Triangulation with rms_error in distorted pixels.
-    1. `camera_model.undistort_points(..., output="pixels")`: the same camera without distortion, so
-       the gate stays in (undistorted) pixels; 2. `triangulate_robust` with P = K [R | t];
-    3. `refine_reprojection` over the views kept by step 2 (refine_iterations = 0 skips it).
+    t (C, 3); weights (C, N) or None -> Triangulation with rms_error in distorted pixels and used
+    (C, N). The (C, N, 2) form of `triangulate_view_lists`.
     """
-    undistorted = camera_model.undistort_points(pixels, K, dist, output="pixels")
-    projections = camera_model.projection_matrices(K, R, t)
-    robust = triangulate_robust(projections, undistorted, weights, gate_px, min_views, passes)
-    points, rms = refine_reprojection(robust.points, pixels, robust.used, K, dist, R, t, refine_iterations)
+    pixels = np.asarray(pixels, dtype=np.float64)
+    _check_points2d(pixels, np.shape(K)[0])
+    weights = _check_weights(weights, pixels.shape[:2])
+    seen = observed_views(pixels) & (weights > 0)
+    point, camera = np.nonzero(seen.T)
+    result = triangulate_view_lists(pixels[camera, point], point, camera, pixels.shape[1], K, dist, R, t,
+                                    weights[camera, point], gate_px, min_views, passes, refine_iterations)
+    used = np.zeros(seen.shape, dtype=bool)
+    used[camera, point] = result.used
+    return Triangulation(result.points, result.rms_error, result.n_views, used)
+
+
+def triangulate_view_lists(
+    pixels: np.ndarray,
+    point: np.ndarray,
+    camera: np.ndarray,
+    n_points: int,
+    K: np.ndarray,
+    dist: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    weights: np.ndarray | None = None,
+    gate_px: float = DEFAULT_GATE_PX,
+    min_views: int = DEFAULT_MIN_VIEWS,
+    passes: int = DEFAULT_REJECTION_PASSES,
+    refine_iterations: int = DEFAULT_REFINE_ITERATIONS,
+) -> Triangulation:
+    """Eq. (1) for distorted pixel detections given as lists of views: undistort, robust DLT, refine.
+
+    pixels: (V, 2) distorted pixels (NaN = not seen) of camera camera[v] ((V,) int) seeing point
+    point[v] ((V,) int in [0, n_points)), any order, at most one view per (point, camera); K (C, 3, 3),
+    dist (C, k), R (C, 3, 3), t (C, 3); weights (V,) or None -> Triangulation with rms_error in
+    distorted pixels and used (V,).
+    1. `camera_model.undistort_points(..., output="pixels")` of each view through its camera: the same
+       camera without distortion, so the gate stays in (undistorted) pixels; 2. `triangulate_robust_views`
+       with P = K [R | t]; 3. `refine_reprojection`'s Levenberg-Marquardt over the views kept by step 2
+       (refine_iterations = 0 skips it). Work and memory go with the number of views V.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    dist8 = camera_model.distortion_to_8(dist)
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    n_cameras = K.shape[0] if K.ndim == 3 else -1
+    if K.shape != (n_cameras, 3, 3) or dist8.shape != (n_cameras, 8) or R.shape != (n_cameras, 3, 3) \
+            or t.shape != (n_cameras, 3):
+        raise ValueError(f"K (C, 3, 3), dist (C, k), R (C, 3, 3), t (C, 3) must describe one rig; got {K.shape}, "
+                         f"{np.shape(dist)}, {R.shape}, {t.shape}")
+    if refine_iterations < 0:
+        raise ValueError(f"iterations must be >= 0, got {refine_iterations}")
+    point, camera, pixels, weights, seen, order = _check_view_lists(point, camera, pixels, n_points, n_cameras,
+                                                                    weights)
+    undistorted = np.full(pixels.shape, np.nan)
+    undistorted[seen] = camera_model.undistort_points(pixels[seen][:, None, :], K[camera[seen]],
+                                                      dist8[camera[seen]], output="pixels")[:, 0]
+    robust = triangulate_robust_views(camera_model.projection_matrices(K, R, t), point, camera, undistorted,
+                                      n_points, weights, gate_px, min_views, passes)
+    used = order[robust.used[order]]  # the used views, sorted by (point, camera)
+    points, rms = _refine_views(robust.points, point[used], camera[used], pixels[used], (K, dist8, R, t),
+                                refine_iterations)
     return Triangulation(points=points, rms_error=rms, n_views=robust.n_views, used=robust.used)
 
 
@@ -774,13 +962,14 @@ def assign_instances(
                                                 hypothesis_views, rng)
         # 3. inliers, one per camera, refit, inliers again
         for _ in range(2):
-            errors = _slot_errors(projections, slot_camera, slot_points, best_position[:, None, :])[:, 0, :]
+            errors = _slot_errors(projections, slot_camera, slot_points, best_position[:, None, :],
+                                  available)[:, 0, :]
             inliers = _one_per_camera(available & (errors <= gate_px), errors, slot_camera)
             found = np.count_nonzero(inliers, axis=1) >= min_views
             refit = _solve_dlt(projections[slot_camera].transpose(1, 0, 2, 3), slot_points.transpose(1, 0, 2),
                                inliers.T.astype(float)) if found.any() else best_position
             best_position = np.where(found[:, None], refit, np.nan)
-        errors = _slot_errors(projections, slot_camera, slot_points, best_position[:, None, :])[:, 0, :]
+        errors = _slot_errors(projections, slot_camera, slot_points, best_position[:, None, :], available)[:, 0, :]
         inliers = _one_per_camera(available & (errors <= gate_px), errors, slot_camera)
         found = (np.count_nonzero(inliers, axis=1) >= min_views) & np.all(np.isfinite(best_position), axis=1)
         inliers &= found[:, None]
