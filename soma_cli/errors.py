@@ -7,6 +7,8 @@ Anything else that escapes a command is a bug: exit 1 with a one-line summary, t
 
 from __future__ import annotations
 
+import json
+
 EXIT_OK = 0
 EXIT_COMPUTE = 1
 EXIT_INPUT = 2
@@ -32,3 +34,28 @@ class ComputeError(SomaError):
     """The computation failed on input that was valid."""
 
     exit_code = EXIT_COMPUTE
+
+
+def read_error(source, error: BaseException, what: str, expected: str | None = None) -> InputError:
+    """The one line for a file that could not be read, decoded as text or parsed as JSON.
+
+    error: the OSError, UnicodeDecodeError, json.JSONDecodeError, ValueError (a JSON integer of over 4300
+    digits) or RecursionError (JSON nested too deeply) raised; what: the file it should be ("a suit file");
+    expected: its content ("suit JSON"; default `what`). Every reader of soma's files turns these errors into
+    messages here (formats.textfile's readers, the model's files: model/ cannot import formats/), so a file's
+    trouble reads the same whichever command met it."""
+    expected = expected or what
+    if isinstance(error, FileNotFoundError):
+        return InputError(f"{source}: no such file (expected {what})")
+    if isinstance(error, IsADirectoryError):
+        return InputError(f"{source}: is a directory, not {what}")
+    if isinstance(error, OSError):
+        return InputError(f"{source}: cannot read: {error.strerror or error}")
+    if isinstance(error, UnicodeDecodeError):
+        return InputError(f"{source}: not a text file (expected {expected})")
+    if isinstance(error, json.JSONDecodeError):
+        return InputError(f"{source}:{error.lineno}: not valid JSON: {error.msg} (column {error.colno}); "
+                          f"expected {expected}")
+    if isinstance(error, RecursionError):
+        return InputError(f"{source}: JSON nested too deeply; expected {expected}")
+    return InputError(f"{source}: not valid JSON: {' '.join(str(error).split())[:120]}; expected {expected}")

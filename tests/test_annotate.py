@@ -242,7 +242,8 @@ def test_bad_inputs_are_one_line_exit_2_no_output(subject, tmp_path, capsys):
     not_image = tmp_path / "atlas.txt"
     not_image.write_text("hello")
     cases = [
-        ([tmp_path / "none.png", "--mesh", subject["mesh"], "--suit", subject["suit"]], "no such atlas image"),
+        ([tmp_path / "none.png", "--mesh", subject["mesh"], "--suit", subject["suit"]],
+         "no such file (expected an atlas image)"),
         ([not_image, "--mesh", subject["mesh"], "--suit", subject["suit"]], "not an image"),
         ([subject["atlas"], "--mesh", no_uv, "--suit", subject["suit"]], "face without texture coordinates"),
         ([subject["atlas"], "--mesh", subject["mesh"], "--suit", subject["mesh"]], "not valid JSON"),

@@ -439,7 +439,7 @@ def test_suit_json_round_trip(tmp_path, suit):
     (lambda r: r.update(marker_size_m="3cm"), "'marker_size_m' must be a positive number"),
     (lambda r: r.update(marker_size_m=0), "'marker_size_m' must be a positive number"),
     (lambda r: r.update(dictionary="DICT_9X9"), "unknown 'dictionary'"),
-    (lambda r: r.update(format="other"), "'format' must be 'soma-suit'"),
+    (lambda r: r.update(format="other"), 'format is "other"; expected "soma-suit" \\(a suit file\\)'),
     (lambda r: r.update(version=2), "newer than this soma reads"),
     (lambda r: r.update(markers=[]), "'markers' must be a non-empty list"),
     (lambda r: r.update(atlas={"width": 0, "height": 5, "image": "a.png"}), "atlas: 'width' must be a positive"),
@@ -457,7 +457,7 @@ def test_suit_json_errors_name_the_file_and_marker(tmp_path, change, message):
 
 
 def test_suit_json_unreadable(tmp_path):
-    with pytest.raises(InputError, match="no such suit file"):
+    with pytest.raises(InputError, match=r"no such file \(expected a suit file\)"):
         load_suit(tmp_path / "missing.json")
     path = tmp_path / "broken.json"
     path.write_text('{"format": "soma-suit",\n "version": 1,,}')

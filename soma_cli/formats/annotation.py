@@ -20,7 +20,7 @@ import numpy as np
 from soma_cli.anatomy.atlas import AtlasMarkers, marker_label
 from soma_cli.capture.dictionaries import DEFAULT_DICTIONARY, DICTIONARY_SIZES
 from soma_cli.errors import InputError
-from soma_cli.formats.textfile import read_text_file, write_text_atomic
+from soma_cli.formats.textfile import check_header, describe_value, read_json_file, write_text_atomic
 
 FORMAT_NAME = "soma-annotation"
 FORMAT_VERSION = 1
@@ -128,17 +128,7 @@ def load_annotation(path: str | Path, partial: bool = False) -> Annotation:
     """Read an annotation JSON file (`partial`: manual corners, see the format). InputError naming the file."""
     path = Path(path)
     source = str(path)
-    text = read_text_file(path, "an annotation JSON file", "annotation JSON")
-    try:
-        document = json.loads(text, parse_constant=_refuse_constant)
-    except json.JSONDecodeError as error:
-        raise InputError(f"{source}:{error.lineno}: not valid JSON: {error.msg} (column {error.colno})") from None
-    except ValueError as error:  # an integer of more than 4300 digits
-        raise InputError(f"{source}: not valid JSON: {error}") from None
-    except _Problem as problem:
-        raise InputError(f"{source}: {problem}") from None
-    except RecursionError:
-        raise InputError(f"{source}: JSON nested too deeply") from None
+    document = read_json_file(path, "an annotation JSON file", "annotation JSON", finite=True)
     return annotation_from_json_dict(document, source, partial=partial)
 
 
@@ -176,20 +166,7 @@ def annotation_to_json_dict(annotation: Annotation) -> dict:
 
 def annotation_from_json_dict(document, source: str, partial: bool = False) -> Annotation:
     """Parse an annotation JSON document (already decoded); `source` names it in error messages."""
-    if not isinstance(document, dict):
-        raise InputError(f"{source}: expected a JSON object with \"format\": \"{FORMAT_NAME}\", "
-                         f"got {_describe(document)}")
-    if "format" not in document:
-        raise InputError(f"{source}: not an annotation file (no \"format\": \"{FORMAT_NAME}\" field)")
-    if document["format"] != FORMAT_NAME:
-        raise InputError(f"{source}: format is {_describe(document['format'])}; expected \"{FORMAT_NAME}\"")
-    version = document.get("version")
-    if type(version) is not int:
-        raise InputError(f"{source}: \"version\" must be the integer {FORMAT_VERSION}, got {_describe(version)}")
-    if version > FORMAT_VERSION:
-        raise InputError(f"{source}: version {version} is newer than this soma reads ({FORMAT_VERSION}); upgrade soma")
-    if version < 1:
-        raise InputError(f"{source}: version {version} is not a valid version (expected {FORMAT_VERSION})")
+    check_header(document, source, FORMAT_NAME, FORMAT_VERSION, "an annotation file")
     try:
         atlas_path, width, height = _atlas(document.get("atlas"), required=not partial)
         dictionary = _dictionary(document.get("dictionary", None if not partial else DEFAULT_DICTIONARY))
@@ -197,7 +174,7 @@ def annotation_from_json_dict(document, source: str, partial: bool = False) -> A
         raise InputError(f"{source}: {problem}") from None
     entries = document.get("markers")
     if not isinstance(entries, list):
-        raise InputError(f"{source}: \"markers\" must be an array of marker objects, got {_describe(entries)}")
+        raise InputError(f"{source}: \"markers\" must be an array of marker objects, got {describe_value(entries)}")
     n_ids = DICTIONARY_SIZES[dictionary]
     ids = np.zeros(len(entries), dtype=np.int64)
     instances = np.zeros(len(entries), dtype=np.int64)
@@ -242,14 +219,10 @@ def _finite(number) -> bool:
         return False
 
 
-def _refuse_constant(name: str):
-    raise _Problem(f"{name} is not a number soma accepts (all numbers must be finite)")
-
-
 def _integer(value, what: str, low: int, high: int | None = None) -> int:
     if type(value) is not int or value < low or (high is not None and value > high):
         span = f"{low}..{high}" if high is not None else f">= {low}"
-        raise _Problem(f"{what} must be an integer {span}, got {_describe(value)}")
+        raise _Problem(f"{what} must be an integer {span}, got {describe_value(value)}")
     return value
 
 
@@ -260,11 +233,11 @@ def _atlas(atlas, required: bool) -> tuple[str | None, int | None, int | None]:
         return None, None, None
     if not isinstance(atlas, dict):
         raise _Problem(f"\"atlas\" must be an object {{\"path\": ..., \"width\": W, \"height\": H}}, "
-                       f"got {_describe(atlas)}")
+                       f"got {describe_value(atlas)}")
     path = atlas.get("path")
     if not isinstance(path, str) or not path:
         if required or path is not None:
-            raise _Problem(f"atlas.path must be a non-empty string, got {_describe(path)}")
+            raise _Problem(f"atlas.path must be a non-empty string, got {describe_value(path)}")
         path = None
     width, height = atlas.get("width"), atlas.get("height")
     if not required and width is None and height is None:
@@ -275,13 +248,13 @@ def _atlas(atlas, required: bool) -> tuple[str | None, int | None, int | None]:
 def _dictionary(name) -> str:
     if not isinstance(name, str) or name not in DICTIONARY_SIZES:
         raise _Problem(f"\"dictionary\" must be an OpenCV ArUco dictionary name such as \"{DEFAULT_DICTIONARY}\", "
-                       f"got {_describe(name)}")
+                       f"got {describe_value(name)}")
     return name
 
 
 def _key(entry, n_ids: int, dictionary: str) -> tuple[int, int]:
     if not isinstance(entry, dict):
-        raise _Problem(f"must be an object with id, instance, corners, source; got {_describe(entry)}")
+        raise _Problem(f"must be an object with id, instance, corners, source; got {describe_value(entry)}")
     for field in ("id", "instance"):
         if field not in entry:
             raise _Problem(f"missing \"{field}\"")
@@ -294,7 +267,7 @@ def _marker(entry: dict, partial: bool, width: int | None, height: int | None) -
         raise _Problem("missing \"corners\"")
     corners = entry["corners"]
     if not isinstance(corners, list):
-        raise _Problem(f"\"corners\" must be an array of 4 [x, y] pairs, got {_describe(corners)}")
+        raise _Problem(f"\"corners\" must be an array of 4 [x, y] pairs, got {describe_value(corners)}")
     given = sum(c is not None for c in corners)
     if partial and len(corners) != 4:
         raise _Problem(f"\"corners\" must have 4 entries, [x, y] or null, got {len(corners)}")
@@ -306,7 +279,7 @@ def _marker(entry: dict, partial: bool, width: int | None, height: int | None) -
             continue
         if not isinstance(corner, list) or len(corner) != 2 \
                 or not all(type(c) in (int, float) and _finite(c) for c in corner):
-            raise _Problem(f"corner {index} must be [x, y], two finite numbers, got {_describe(corner)}")
+            raise _Problem(f"corner {index} must be [x, y], two finite numbers, got {describe_value(corner)}")
         x, y = float(corner[0]), float(corner[1])
         if width is not None and not (-0.5 <= x <= width - 0.5 and -0.5 <= y <= height - 0.5):
             raise _Problem(f"corner {index} at ({x:g}, {y:g}) lies outside the {width}x{height} atlas")
@@ -315,13 +288,13 @@ def _marker(entry: dict, partial: bool, width: int | None, height: int | None) -
         raise _Problem("gives no corner; a record needs at least one")
     source = entry.get("source", "manual" if partial else None)
     if source not in SOURCES:
-        raise _Problem(f"\"source\" must be \"detected\" or \"manual\", got {_describe(source)}")
+        raise _Problem(f"\"source\" must be \"detected\" or \"manual\", got {describe_value(source)}")
     return out, source == "manual"
 
 
 def _missing(value, n_ids: int, dictionary: str) -> np.ndarray:
     if not isinstance(value, list):
-        raise _Problem(f"\"missing\" must be an array of {{\"id\": ID, \"instance\": I}}, got {_describe(value)}")
+        raise _Problem(f"\"missing\" must be an array of {{\"id\": ID, \"instance\": I}}, got {describe_value(value)}")
     out = np.zeros((len(value), 2), dtype=np.int64)
     for position, entry in enumerate(value):
         try:
@@ -345,13 +318,3 @@ def _json_text(document: dict) -> str:
         lines.append(f"  {items[-1]}],")
     lines[-1] = lines[-1].rstrip(",") + "}"
     return "\n".join(lines) + "\n"
-
-
-def _describe(value, limit: int = 60) -> str:
-    """A short one-line rendering of a value for an error message."""
-    try:
-        text = json.dumps(value, allow_nan=True, default=str)
-    except (TypeError, ValueError, RecursionError):
-        text = repr(value)
-    text = " ".join(text.split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -368,14 +368,9 @@ def read_bvh(path) -> Motion:
 
 
 def _read_text(path: Path) -> str:
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a directory, not a BVH file") from None
-    except OSError as err:
-        raise InputError(f"{path}: cannot read: {err.strerror or err}") from None
+    from soma_cli.formats.textfile import read_file_bytes
+
+    data = read_file_bytes(path, "a BVH file")
     if b"\x00" in data:
         line = data[: data.index(b"\x00")].count(b"\n") + 1
         raise InputError(f"{path}:{line}: binary data (NUL byte) in what should be a BVH text file")

@@ -23,7 +23,7 @@ import numpy as np
 from soma_cli.body.rotations import axis_angle_to_matrix
 from soma_cli.capture.camera_model import Camera, CameraRig
 from soma_cli.errors import InputError
-from soma_cli.formats.textfile import read_text_file, write_text_atomic
+from soma_cli.formats.textfile import check_header, describe_value, parse_json, read_text_file, write_text_atomic
 
 FORMAT_NAME = "soma-cameras"
 FORMAT_VERSION = 1
@@ -142,7 +142,7 @@ def load_cameras(path: str | Path, *, default_size: tuple[int, int] | None = Non
     if head.startswith(("%YAML", "<?xml", "<opencv_storage")):
         return _rig_from_opencv(text, source, path.stem, default_size)
     if head.startswith("{"):
-        document = _parse_json(text, source)
+        document = parse_json(text, source, "soma cameras JSON, calibration TOML or OpenCV YAML")
         if isinstance(document, dict) and "format" not in document and "camera_matrix" in document:
             return _rig_from_opencv(text, source, path.stem, default_size)
         return cameras_from_json_dict(document, source)
@@ -277,23 +277,11 @@ def cameras_to_json_dict(rig: CameraRig) -> dict:
 
 def cameras_from_json_dict(document, source: str) -> CameraRig:
     """Parse a soma cameras JSON document (already decoded); `source` names it in error messages."""
-    if not isinstance(document, dict):
-        raise InputError(f"{source}: expected a JSON object with \"format\": \"{FORMAT_NAME}\", got {_describe(document)}")
-    if "format" not in document:
-        raise InputError(f"{source}: not a soma cameras file (no \"format\": \"{FORMAT_NAME}\" field)")
-    if document["format"] != FORMAT_NAME:
-        raise InputError(f"{source}: format is {_describe(document['format'])}; expected \"{FORMAT_NAME}\"")
-    version = document.get("version")
-    if type(version) is not int:
-        raise InputError(f"{source}: \"version\" must be the integer {FORMAT_VERSION}, got {_describe(version)}")
-    if version > FORMAT_VERSION:
-        raise InputError(f"{source}: version {version} is newer than this soma reads ({FORMAT_VERSION}); upgrade soma")
-    if version < 1:
-        raise InputError(f"{source}: version {version} is not a valid version (expected {FORMAT_VERSION})")
+    check_header(document, source, FORMAT_NAME, FORMAT_VERSION, "a soma cameras file")
     up = _parse_world(document.get("world"), source)
     entries = document.get("cameras")
     if not isinstance(entries, list) or not entries:
-        raise InputError(f"{source}: \"cameras\" must be a non-empty array of camera objects, got {_describe(entries)}")
+        raise InputError(f"{source}: \"cameras\" must be a non-empty array of camera objects, got {describe_value(entries)}")
     cameras = []
     for position, entry in enumerate(entries):
         label = _label(entry.get("name") if isinstance(entry, dict) else None, position)
@@ -307,41 +295,30 @@ def cameras_from_json_dict(document, source: str) -> CameraRig:
 # --- soma JSON ----------------------------------------------------------------------------------
 
 
-def _parse_json(text: str, source: str):
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as error:
-        raise InputError(f"{source}:{error.lineno}: not valid JSON: {error.msg} (column {error.colno})") from None
-    except RecursionError:
-        raise InputError(f"{source}: JSON nested too deeply") from None
-    except ValueError as error:  # an integer of more than 4300 digits
-        raise InputError(f"{source}: not valid JSON: {error}") from None
-
-
 def _parse_world(world, source: str) -> str | None:
     if world is None:
         return None
     if not isinstance(world, dict):
-        raise InputError(f"{source}: \"world\" must be an object like {{\"up\": \"z\", \"units\": \"m\"}}, got {_describe(world)}")
+        raise InputError(f"{source}: \"world\" must be an object like {{\"up\": \"z\", \"units\": \"m\"}}, got {describe_value(world)}")
     units = world.get("units", "m")
     if units != "m":
-        raise InputError(f"{source}: world units are {_describe(units)}; soma works in metres: "
+        raise InputError(f"{source}: world units are {describe_value(units)}; soma works in metres: "
                          "give t in metres and \"units\": \"m\"")
     up = world.get("up")
     if up is not None and up not in ("y", "z"):
-        raise InputError(f"{source}: world up is {_describe(up)}; it must be \"y\", \"z\" or null")
+        raise InputError(f"{source}: world up is {describe_value(up)}; it must be \"y\", \"z\" or null")
     return up
 
 
 def _camera_from_json(entry) -> Camera:
     if not isinstance(entry, dict):
-        raise _Problem(f"must be an object with name, size, K, dist, R, t; got {_describe(entry)}")
+        raise _Problem(f"must be an object with name, size, K, dist, R, t; got {describe_value(entry)}")
     for field in ("name", "size", "K", "dist", "R", "t"):
         if field not in entry:
             raise _Problem(f"missing \"{field}\"")
     name = entry["name"]
     if not isinstance(name, str) or not name.strip():
-        raise _Problem(f"\"name\" must be a non-empty string, got {_describe(name)}")
+        raise _Problem(f"\"name\" must be a non-empty string, got {describe_value(name)}")
     width, height = _image_size(entry["size"], "size")
     fps = entry.get("fps")
     if fps is not None:
@@ -381,7 +358,7 @@ def _rig_from_calibration_toml(document: dict, source: str) -> CameraRig:
         tables = document["cameras"]
         if not isinstance(tables, dict):
             raise InputError(f"{source}: \"cameras\" must be a table of camera tables ([cameras.NAME]), "
-                             f"got {_describe(tables)}")
+                             f"got {describe_value(tables)}")
     else:
         tables = document
     keys = [key for key, table in tables.items()
@@ -414,10 +391,10 @@ def _camera_from_toml(table: dict, key: str) -> Camera:
     if fisheye is True:
         raise _Problem("fisheye = true: the fisheye lens model is not supported (only OpenCV's pinhole model)")
     if fisheye is not False:
-        raise _Problem(f"\"fisheye\" must be true or false, got {_describe(fisheye)}")
+        raise _Problem(f"\"fisheye\" must be true or false, got {describe_value(fisheye)}")
     name = table.get("name", key)
     if not isinstance(name, str) or not name.strip():
-        raise _Problem(f"\"name\" must be a non-empty string, got {_describe(name)}")
+        raise _Problem(f"\"name\" must be a non-empty string, got {describe_value(name)}")
     width, height = _image_size(table["size"], "size")
     fps = table.get("fps")
     return Camera(
@@ -561,12 +538,12 @@ def _array(value, shape: tuple, what: str) -> np.ndarray:
         return np.array(walk(value, shape), dtype=np.float64)
     except ValueError:
         expected = "a list of numbers" if shape == (None,) else f"a {'x'.join(map(str, shape))} array of numbers"
-        raise _Problem(f"\"{what}\" must be {expected}, got {_describe(value)}") from None
+        raise _Problem(f"\"{what}\" must be {expected}, got {describe_value(value)}") from None
 
 
 def _number(value, what: str) -> float:
     if type(value) not in (int, float):
-        raise _Problem(f"\"{what}\" must contain numbers, got {_describe(value)}")
+        raise _Problem(f"\"{what}\" must contain numbers, got {describe_value(value)}")
     try:
         number = float(value)
     except OverflowError:
@@ -578,7 +555,7 @@ def _number(value, what: str) -> float:
 
 def _image_size(value, what: str) -> tuple[int, int]:
     if not isinstance(value, list) or len(value) != 2:
-        raise _Problem(f"\"{what}\" must be [width, height] in pixels, got {_describe(value)}")
+        raise _Problem(f"\"{what}\" must be [width, height] in pixels, got {describe_value(value)}")
     sizes = []
     for item in value:
         if type(item) is int:
@@ -588,7 +565,7 @@ def _image_size(value, what: str) -> tuple[int, int]:
             size = int(number) if number == int(number) else 0
         if not 0 < size <= _MAX_IMAGE_SIDE:
             raise _Problem(f"\"{what}\" must be two positive whole numbers of pixels (at most {_MAX_IMAGE_SIDE}), "
-                           f"got {_describe(value)}")
+                           f"got {describe_value(value)}")
         sizes.append(size)
     return sizes[0], sizes[1]
 
@@ -598,7 +575,7 @@ def _rotation(value, what: str) -> np.ndarray:
         return axis_angle_to_matrix(_array(value, (3,), what))
     if isinstance(value, list) and len(value) == 3:
         return _array(value, (3, 3), what)
-    raise _Problem(f"\"{what}\" must be a Rodrigues vector [rx, ry, rz] or a 3x3 matrix, got {_describe(value)}")
+    raise _Problem(f"\"{what}\" must be a Rodrigues vector [rx, ry, rz] or a 3x3 matrix, got {describe_value(value)}")
 
 
 def _label(name, fallback) -> str:
@@ -606,13 +583,3 @@ def _label(name, fallback) -> str:
     if isinstance(name, str) and name.strip():
         return name if len(name) <= 40 else name[:37] + "..."
     return f"#{fallback}" if isinstance(fallback, int) else str(fallback)
-
-
-def _describe(value, limit: int = 60) -> str:
-    """A short one-line rendering of a value for an error message."""
-    try:
-        text = json.dumps(value, allow_nan=True, default=str)
-    except (TypeError, ValueError, RecursionError):
-        text = repr(value)
-    text = " ".join(text.split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -23,9 +23,10 @@ from pathlib import Path
 
 from soma_cli.errors import InputError
 
-NOT_SOMA = ("expected a store (.zarr), a BVH file, a model or export folder, a training checkpoint, an evaluation "
-            "report (JSON or CSV), an annotation, suit, subject, cameras or skin-weights JSON file, a TRC, C3D or CSV "
-            "marker file, an OBJ, PLY, PC2 or GLB mesh, a USD stage, an image or a video, or a manifest line")
+SOMA_READS = ("a store (.zarr), a BVH file, a model or export folder, a training checkpoint, an evaluation "
+              "report (JSON or CSV), an annotation, suit, subject, cameras or skin-weights JSON file, a TRC, C3D or "
+              "CSV marker file, an OBJ, PLY, PC2 or GLB mesh, a USD stage, an image or a video, or a manifest line")
+NOT_SOMA = f"expected {SOMA_READS}"
 
 # ---------------------------------------------------------------------------------------------- units
 
@@ -54,15 +55,9 @@ def array_unit(kind: str, name: str) -> str | None:
 # ---------------------------------------------------------------------------------------------- reading
 
 def _read_json(path: Path, what: str):
-    from soma_cli.formats.textfile import read_text_file
+    from soma_cli.formats.textfile import parse_json, read_text_file
 
-    text = read_text_file(path, what, "JSON")
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as error:
-        raise InputError(f"{path}:{error.lineno}: not valid JSON ({error.msg}); {NOT_SOMA}") from None
-    except (ValueError, RecursionError) as error:
-        raise InputError(f"{path}: not valid JSON ({' '.join(str(error).split())[:80]}); {NOT_SOMA}") from None
+    return parse_json(read_text_file(path, what, "JSON"), path, f"JSON: {SOMA_READS}")
 
 
 def _dict(value) -> dict:

@@ -18,7 +18,6 @@ of a detections store, 4 keypoints per row (see its docstring), so that landmark
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from dataclasses import dataclass
@@ -134,16 +133,9 @@ def read_openpose_folder(folder: str | Path) -> OpenPoseCamera:
 
 def _first_person(path: Path) -> list | None:
     """people[0].pose_keypoints_2d of one file (validated), None when the file has no person."""
-    try:
-        record = json.loads(path.read_text())
-    except OSError as error:
-        raise InputError(f"{path}: cannot read ({error.strerror or error})") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: not a text file; expected OpenPose JSON") from None
-    except json.JSONDecodeError as error:
-        raise InputError(f"{path}:{error.lineno}: not valid JSON ({error.msg})") from None
-    except (ValueError, RecursionError) as error:  # an integer of over 4300 digits; nesting too deep
-        raise InputError(f"{path}: not valid JSON ({' '.join(str(error).split())[:120]})") from None
+    from soma_cli.formats.textfile import read_json_file
+
+    record = read_json_file(path, "an OpenPose JSON file", "OpenPose JSON")
     if not isinstance(record, dict) or not isinstance(record.get("people"), list):
         raise InputError(f"{path}: not OpenPose JSON (no 'people' list)")
     if not record["people"]:

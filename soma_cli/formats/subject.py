@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from soma_cli.errors import InputError
-from soma_cli.formats.textfile import write_text_atomic
+from soma_cli.formats.textfile import check_header, read_json_file, write_text_atomic
 
 SUBJECT_FORMAT = "soma-subject"
 SKIN_WEIGHTS_FORMAT = "soma-skin-weights"
@@ -123,12 +123,8 @@ def load_subject(root: str | Path) -> Subject:
     if not index.is_file():
         raise InputError(f"{root}: not a subject folder (no subject.json); make one with `soma synth` or pass "
                          "the files one by one")
-    try:
-        meta = json.loads(index.read_text())
-    except (OSError, ValueError, RecursionError) as err:  # ValueError: bad UTF-8, bad JSON, 4300+ digits
-        raise InputError(f"{index}: not valid JSON ({err})") from None
-    if not isinstance(meta, dict) or meta.get("format") != SUBJECT_FORMAT:
-        raise InputError(f"{index}: not a soma subject index (format must be {SUBJECT_FORMAT!r})")
+    meta = check_header(read_json_file(index, "a subject index", "soma subject JSON"), index, SUBJECT_FORMAT, 1,
+                        "a soma subject index")
     shots = []
     for k, s in enumerate(meta.get("shots", [])):
         try:
@@ -157,12 +153,8 @@ def load_skin_weights(path: str | Path, joint_names=None) -> tuple[np.ndarray, l
     """Read skin weights -> ((N, J) float64 rows summing to 1, joint names). With `joint_names` the columns
     follow that order and a joint of the file that is not in it is an error."""
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError, RecursionError) as err:  # ValueError: bad UTF-8, bad JSON, 4300+ digits
-        raise InputError(f"{path}: cannot read skin weights JSON ({err})") from None
-    if not isinstance(doc, dict) or doc.get("format") != SKIN_WEIGHTS_FORMAT:
-        raise InputError(f"{path}: not a skin weights file (format must be {SKIN_WEIGHTS_FORMAT!r})")
+    doc = check_header(read_json_file(path, "a skin weights file", "skin weights JSON"), path, SKIN_WEIGHTS_FORMAT, 1,
+                       "a skin weights file")
     try:
         n = int(doc["n_vertices"])
         names = [str(j) for j in doc["joints"]]

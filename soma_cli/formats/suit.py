@@ -15,7 +15,7 @@ import numpy as np
 
 from soma_cli.capture.dictionaries import DICTIONARY_SIZES
 from soma_cli.errors import InputError
-from soma_cli.formats.textfile import read_text_file, write_text_atomic
+from soma_cli.formats.textfile import check_header, read_json_file, write_text_atomic
 
 FORMAT = "soma-suit"
 VERSION = 1
@@ -124,28 +124,7 @@ def load_suit(path: str | Path) -> Suit:
     """Read and validate a suit file. Raises InputError('FILE: ...; what to do') on any problem."""
     path = Path(path)
     name = str(path)
-    if not path.exists():
-        raise InputError(f"{name}: no such suit file")
-    text = read_text_file(path, "a suit file", "suit JSON")
-    try:
-        record = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise InputError(f"{name}:{err.lineno}: not valid JSON ({err.msg})") from None
-    except ValueError as err:  # an integer of more than 4300 digits
-        raise InputError(f"{name}: not valid JSON ({err})") from None
-    except RecursionError:
-        raise InputError(f"{name}: JSON nested too deeply; is this a suit file?") from None
-    if not isinstance(record, dict):
-        raise InputError(f"{name}: a suit file is a JSON object, got {type(record).__name__}")
-    if record.get("format") != FORMAT:
-        raise InputError(f"{name}: 'format' must be {FORMAT!r}, got {_short(record.get('format'))}; "
-                         "is this a suit file?")
-    version = record.get("version")
-    if not _is_int(version) or version < 1:
-        raise InputError(f"{name}: 'version' must be a positive integer, got {_short(version)}")
-    if version > VERSION:
-        raise InputError(f"{name}: suit format version {version} is newer than this soma reads ({VERSION}); "
-                         "upgrade soma")
+    record = check_header(read_json_file(path, "a suit file", "suit JSON"), name, FORMAT, VERSION, "a suit file")
     dictionary = record.get("dictionary")
     if not isinstance(dictionary, str) or dictionary not in DICTIONARY_SIZES:
         raise InputError(f"{name}: unknown 'dictionary' {_short(dictionary)}; use an OpenCV name such as 'DICT_4X4_1000'")
@@ -252,6 +231,24 @@ def _is_finite(value) -> bool:
 def _short(value, limit: int = 60) -> str:
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def read_atlas_image(path: str | Path) -> tuple[np.ndarray, bytes]:
+    """A suit's atlas image (8-bit grey, RGB or RGBA, any format OpenCV reads) -> (image (H, W) or (H, W, 3|4)
+    uint8 in OpenCV's channel order, the file's bytes). InputError naming the file otherwise."""
+    import cv2
+
+    from soma_cli.formats.textfile import read_file_bytes
+
+    data = read_file_bytes(path, "an atlas image")
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    if image is None:
+        raise InputError(f"{path}: not an image OpenCV can read; give the atlas as PNG or JPEG")
+    if image.dtype != np.uint8:
+        raise InputError(f"{path}: a {image.dtype} image; the atlas must be 8-bit per channel")
+    if image.ndim == 3 and image.shape[2] not in (3, 4):
+        raise InputError(f"{path}: an image with {image.shape[2]} channels; give a grey, RGB or RGBA atlas")
+    return image, data
 
 
 def marker_index(suit: Suit) -> dict[tuple[int, int], int]:

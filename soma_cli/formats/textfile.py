@@ -1,14 +1,16 @@
-"""Small text files (JSON, TOML, YAML): reading with one-line errors, writing atomically (a reader never sees
-a half-written file, a crash leaves the old one)."""
+"""Small files (JSON, TOML, YAML, BVH, images): reading with one-line errors (errors.read_error), the header
+check of soma's JSON formats, and writing atomically (a reader never sees a half-written file, a crash leaves
+the old one)."""
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import uuid
 from pathlib import Path
 
-from soma_cli.errors import InputError
+from soma_cli.errors import InputError, read_error
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
@@ -40,20 +42,76 @@ def _remove(path: Path) -> None:
         path.unlink(missing_ok=True)
 
 
+def read_file_bytes(path: str | Path, what: str) -> bytes:
+    """The bytes of `path`, `what` naming the file for the error lines ("an atlas image"): a missing file, a
+    folder or an unreadable file -> one InputError line."""
+    try:
+        return Path(path).read_bytes()
+    except OSError as error:
+        raise read_error(path, error, what) from None
+
+
 def read_text_file(path: str | Path, what: str, expected: str) -> str:
     """The text of `path` (UTF-8, a BOM allowed). For the error lines, `what` names the file ("an annotation
     JSON file") and `expected` its content ("annotation JSON"): a missing file, a folder, an unreadable or a
     binary file -> one InputError line."""
-    source = str(path)
-    try:
-        data = Path(path).read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{source}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"{source}: is a directory, not {what}") from None
-    except OSError as error:
-        raise InputError(f"{source}: cannot read: {error.strerror or error}") from None
+    data = read_file_bytes(path, what)
     try:
         return data.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise InputError(f"{source}: not a text file (expected {expected})") from None
+    except UnicodeDecodeError as error:
+        raise read_error(path, error, what, expected) from None
+
+
+class _NotFinite(ValueError):
+    pass
+
+
+def _refuse_constant(name: str):
+    raise _NotFinite(name)
+
+
+def parse_json(text: str, source, expected: str, *, finite: bool = False):
+    """JSON `text` of file `source` -> the document; broken JSON -> one InputError line saying where and that
+    `expected` ("suit JSON") was expected. finite: NaN and Infinity (which Python's json reads) refused."""
+    try:
+        return json.loads(text, parse_constant=_refuse_constant if finite else None)
+    except _NotFinite as constant:
+        raise InputError(f"{source}: {constant} is not a number soma accepts (all numbers must be finite)") from None
+    except (ValueError, RecursionError) as error:
+        raise read_error(source, error, expected) from None
+
+
+def read_json_file(path: str | Path, what: str, expected: str, *, finite: bool = False):
+    """`read_text_file` then `parse_json`."""
+    return parse_json(read_text_file(path, what, expected), path, expected, finite=finite)
+
+
+def check_header(document, source, name: str, version: int, what: str) -> dict:
+    """The header of a soma JSON format: `document` must be an object with "format": `name` and an integer
+    "version" from 1 to `version` (a newer one: upgrade soma). what: the file it should be ("a suit file"),
+    for the messages. -> the document."""
+    if not isinstance(document, dict):
+        raise InputError(f'{source}: expected a JSON object with "format": "{name}" ({what}), '
+                         f"got {describe_value(document)}")
+    if "format" not in document:
+        raise InputError(f'{source}: not {what} (no "format": "{name}" field)')
+    if document["format"] != name:
+        raise InputError(f'{source}: format is {describe_value(document["format"])}; expected "{name}" ({what})')
+    found = document.get("version")
+    if type(found) is not int:
+        raise InputError(f'{source}: "version" must be the integer {version}, got {describe_value(found)}')
+    if found > version:
+        raise InputError(f"{source}: version {found} is newer than this soma reads ({version}); upgrade soma")
+    if found < 1:
+        raise InputError(f"{source}: version {found} is not a valid version (expected {version})")
+    return document
+
+
+def describe_value(value, limit: int = 60) -> str:
+    """A short one-line rendering of a JSON value for an error message."""
+    try:
+        text = json.dumps(value, allow_nan=True, default=str)
+    except (TypeError, ValueError, RecursionError):
+        text = repr(value)
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."

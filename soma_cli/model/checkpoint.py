@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from soma_cli.errors import InputError
+from soma_cli.errors import InputError, read_error
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "weights.safetensors"
@@ -250,15 +250,9 @@ def _write_json(path: Path, data) -> None:
 
 def _read_json(path: Path):
     try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: missing") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise InputError(f"{path}: cannot read: {err}") from None
-    except json.JSONDecodeError as err:
-        raise InputError(f"{path}:{err.lineno}: not valid JSON: {err.msg}") from None
-    except (ValueError, RecursionError) as err:  # an integer of over 4300 digits; nesting too deep
-        raise InputError(f"{path}: not valid JSON: {' '.join(str(err).split())[:120]}") from None
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError, RecursionError) as err:  # ValueError: bad UTF-8 or JSON, 4300+ digit integers
+        raise read_error(path, err, f"a model's {path.name}", "JSON") from None
 
 
 def _save_tensors(path: Path, tensors: dict) -> str:

@@ -186,26 +186,14 @@ def load_inputs(atlas: Path, mesh: Path, suit: Path, inverted: bool, snap_px: fl
 
 
 def read_atlas_image(path: Path):
-    """An 8-bit atlas image -> (image (H, W) or (H, W, 3|4) uint8, bytes for the browser, their MIME type)."""
+    """An 8-bit atlas image (formats.suit.read_atlas_image) -> (image (H, W) or (H, W, 3|4) uint8, bytes for
+    the browser, their MIME type)."""
     import cv2
-    import numpy as np
+
+    from soma_cli.formats.suit import read_atlas_image as read_image
 
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such atlas image") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a directory; give the atlas image file") from None
-    except OSError as error:
-        raise InputError(f"{path}: cannot read: {error.strerror or error}") from None
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-    if image is None:
-        raise InputError(f"{path}: not an image OpenCV can read; give the atlas as PNG or JPEG")
-    if image.dtype != np.uint8:
-        raise InputError(f"{path}: a {image.dtype} image; the atlas must be 8-bit per channel")
-    if image.ndim == 3 and image.shape[2] not in (3, 4):
-        raise InputError(f"{path}: an image with {image.shape[2]} channels; give a grey, RGB or RGBA atlas")
+    image, data = read_image(path)
     if data[:8] == b"\x89PNG\r\n\x1a\n":
         return image, data, "image/png"
     if data[:3] == b"\xff\xd8\xff":

@@ -329,7 +329,7 @@ def read_markers(paths: BindPaths, template: Template, snap_px: float, inverted:
     import numpy as np
 
     from soma_cli.anatomy.atlas import AtlasMarkers, marker_label, merge_annotations, suit_corners
-    from soma_cli.formats.suit import load_suit
+    from soma_cli.formats.suit import load_suit, read_atlas_image
 
     suit = load_suit(paths.suit)
     suit_markers = np.stack([suit.ids, suit.instances], axis=1)
@@ -363,7 +363,7 @@ def read_markers(paths: BindPaths, template: Template, snap_px: float, inverted:
         if atlas is None:
             raise InputError(f"no annotation and no atlas image: give --annotation (from soma annotate) or --atlas "
                              f"(the suit {paths.suit} names none)")
-        image = _read_image(atlas)
+        image = read_atlas_image(atlas)[0]
         height, width = image.shape[:2]
         if suit.atlas is not None and (width, height) != (suit.atlas.width, suit.atlas.height):
             raise InputError(f"{atlas}: the atlas is {width}x{height} pixels but {paths.suit} says "
@@ -396,22 +396,6 @@ def _rows_of(ids, instances, suit_markers):
 
     table = {(int(i), int(j)): m for m, (i, j) in enumerate(suit_markers.tolist())}
     return np.asarray([table[(int(i), int(j))] for i, j in zip(ids, instances)], dtype=np.int64)
-
-
-def _read_image(path: Path):
-    import cv2
-    import numpy as np
-
-    try:
-        data = Path(path).read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such atlas image") from None
-    except OSError as error:
-        raise InputError(f"{path}: cannot read: {error.strerror or error}") from None
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-    if image is None or image.dtype != np.uint8:
-        raise InputError(f"{path}: not an 8-bit image OpenCV can read; give the atlas as PNG or JPEG")
-    return image
 
 
 def _search_atlas(image, suit, template: Template, snap_px: float, inverted: bool):

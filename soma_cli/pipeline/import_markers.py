@@ -7,7 +7,6 @@ triangulated one, and `soma export -f trc|c3d` writes the same numbers back.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from soma_cli.errors import InputError
@@ -104,13 +103,9 @@ def import_markers(source: Path, *, out: Path | None = None, marker_map: Path | 
 
 
 def _read_map(path: Path) -> dict:
-    from soma_cli.formats.textfile import read_text_file
+    from soma_cli.formats.textfile import read_json_file
 
-    text = read_text_file(path, "a marker map JSON file", "a JSON object {marker name: landmark index}")
-    try:
-        mapping = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise InputError(f"{path}:{err.lineno}: not valid JSON: {err.msg}") from None
+    mapping = read_json_file(path, "a marker map JSON file", "a JSON object {marker name: landmark index}")
     if not isinstance(mapping, dict) or not all(
             isinstance(k, str) and (v is None or (isinstance(v, int) and not isinstance(v, bool) and v >= 0))
             for k, v in mapping.items()):

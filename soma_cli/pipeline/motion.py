@@ -82,15 +82,9 @@ def _units_hint(skeleton, raw_offsets, joint_names, parents, bind_offsets, toler
 
 def read_joint_map(path: Path) -> dict:
     """A --joint-map JSON file: {motion joint: subject joint, or null to drop it}."""
-    import json
+    from soma_cli.formats.textfile import read_json_file
 
-    from soma_cli.formats.textfile import read_text_file
-
-    text = read_text_file(path, "a joint map JSON file", "a JSON object {motion joint: subject joint}")
-    try:
-        mapping = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise InputError(f"{path}:{err.lineno}: not valid JSON: {err.msg}") from None
+    mapping = read_json_file(path, "a joint map JSON file", "a JSON object {motion joint: subject joint}")
     if not isinstance(mapping, dict) or not all(isinstance(k, str) and (v is None or isinstance(v, str))
                                                 for k, v in mapping.items()):
         raise InputError(f"{path}: a joint map is a JSON object of motion joint name -> subject joint name (or "
