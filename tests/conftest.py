@@ -28,6 +28,46 @@ def run_soma(*args, input=None, cwd=None, env=None, timeout=600):
                           env=full_env, capture_output=True, text=True, timeout=timeout)
 
 
+# what a fresh interpreter shows of warnings (python -c 'import warnings; print(warnings.filters)'), so that a
+# command run in-process prints on stderr the warnings a real `soma` process would
+_FRESH_INTERPRETER_FILTERS = (("ignore", ResourceWarning, ""), ("ignore", ImportWarning, ""),
+                              ("ignore", PendingDeprecationWarning, ""), ("ignore", DeprecationWarning, ""),
+                              ("default", DeprecationWarning, "__main__"))
+
+
+def run_soma_in_process(*args, input=None, cwd=None, env=None):
+    """`soma ARGS` through soma_cli.app.main in this process, answered as run_soma answers (a CompletedProcess
+    with exit code, stdout and stderr) without a process start (the torch and OpenCV imports: 1.5-3 s each).
+    stderr also gets what a real process would print there beside the command's own lines: the warnings a fresh
+    interpreter shows and library log records of WARNING and above (pytest would otherwise capture both). For
+    tests of what a command prints or refuses; keep a real-process test (run_soma) of each command."""
+    import logging
+    import warnings
+
+    from reliability import run_cli_inprocess
+
+    saved_cwd, saved_env = os.getcwd(), dict(os.environ)
+    root = logging.getLogger()
+    saved_handlers = root.handlers[:]
+    try:
+        os.environ.update({k: str(v) for k, v in (env or {}).items()})
+        if cwd is not None:
+            os.chdir(cwd)
+        root.handlers = []  # records then reach logging.lastResort, which writes to the (redirected) sys.stderr
+        with warnings.catch_warnings(record=True) as shown:
+            warnings.resetwarnings()
+            for action, category, module in _FRESH_INTERPRETER_FILTERS:
+                warnings.filterwarnings(action, category=category, module=module)
+            code, out, err = run_cli_inprocess(args, stdin=input or "")
+    finally:
+        root.handlers = saved_handlers
+        os.chdir(saved_cwd)
+        os.environ.clear()
+        os.environ.update(saved_env)
+    err += "".join(warnings.formatwarning(w.message, w.category, w.filename, w.lineno, w.line) for w in shown)
+    return subprocess.CompletedProcess([sys.executable, "-m", "soma_cli", *map(str, args)], code, out, err)
+
+
 @pytest.fixture
 def soma():
     return run_soma
@@ -54,10 +94,17 @@ def tiny_subject(tmp_path_factory):
 @pytest.fixture(scope="session")
 def pipeline_run(tiny_subject, tmp_path_factory):
     """examples/pipeline.sh on the tiny subject, once per test session (test_pipeline, test_api): (work folder,
-    the CompletedProcess)."""
+    the CompletedProcess). Its stdout and stderr are kept beside the work folder (pipeline.stdout, .stderr)."""
+    reuse = os.environ.get("SOMA_TEST_PIPELINE_WORK")  # developers: a work folder of an earlier session's run
+    if reuse:
+        work = Path(reuse)
+        logs = [(work.parent / f"pipeline.{name}").read_text() for name in ("stdout", "stderr")]
+        return work, subprocess.CompletedProcess(["bash", "examples/pipeline.sh", "tiny", str(work)], 0, *logs)
     env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
     work = tmp_path_factory.mktemp("pipeline") / "work"
     r = subprocess.run(["bash", str(REPO / "examples/pipeline.sh"), "tiny", str(work)], env=env,
                        capture_output=True, text=True, timeout=1800)
     assert r.returncode == 0, r.stderr[-3000:]
+    for name in ("stdout", "stderr"):
+        (work.parent / f"pipeline.{name}").write_text(getattr(r, name))
     return work, r

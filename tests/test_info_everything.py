@@ -1,10 +1,13 @@
 """`soma info` on every kind of file and folder a pipeline run writes (issue 21, item 4).
 
-One real run of the pipeline on the tiny synthetic subject (annotate, detect, triangulate, filter, bind,
-residuals, a closed-form linear model and a one-epoch MLP with held-out markers, infer, an OBJ export, eval with
---csv and -o, the tracks exported as TRC, C3D and CSV, a USD stage and a capture overlay, the manifest lines
-saved as files) is made once for the module; each test then runs `soma info` and `soma info --json` on its outputs and checks the facts against
-what the commands themselves wrote (manifest lines, config.json, export.json, the report).
+One real run of the pipeline on the tiny synthetic subject: annotate, detect, triangulate, filter, bind and
+residuals are examples/pipeline.sh's, which the session runs once (conftest.pipeline_run), on its training shot;
+made here once for the module: a closed-form linear model and a one-epoch MLP with held-out markers, infer, an
+OBJ export, eval with --csv and -o, the tracks exported as TRC, C3D and CSV, a USD stage and a capture overlay,
+the manifest lines saved as files. Each test then runs `soma info` and `soma info --json` on the outputs and
+checks the facts against what the commands themselves wrote (manifest lines, config.json, export.json, the
+report). `soma info` runs in-process here (conftest.run_soma_in_process: the same exit codes, stdout and stderr
+without a process start per call); real `soma info` processes are tested in test_info_exports and test_pipeline.
 """
 
 from __future__ import annotations
@@ -17,11 +20,11 @@ from pathlib import Path
 
 import pytest
 
-from conftest import run_soma
+from conftest import run_soma, run_soma_in_process
 
 
 @pytest.fixture(scope="module")
-def run(tiny_subject, tmp_path_factory):
+def run(tiny_subject, pipeline_run, tmp_path_factory):
     """The outputs of one pipeline run: {name: path}, and the manifest line of each command."""
     work = tmp_path_factory.mktemp("info_everything")
     env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject), "SOMA_NO_PROGRESS": "1",
@@ -37,32 +40,31 @@ def run(tiny_subject, tmp_path_factory):
         manifests[name] = json.loads(r.stdout.strip().splitlines()[-1])
         (work / f"{name}.manifest.json").write_text(r.stdout.strip().splitlines()[-1] + "\n")
 
+    # the capture half: pipeline.sh's annotate and bind (their manifest lines it saved), and its training shot
+    pipeline = pipeline_run[0]
+    for name in ("annotate", "bind"):
+        manifests[name] = json.loads((pipeline / f"{name}.json").read_text().strip().splitlines()[-1])
+    annotation, canonical = pipeline / "annotation.json", pipeline / "canonical.zarr"
+    detections, tracks, filtered, residuals = (pipeline / f"{shot['name']}.{kind}.zarr"
+                                               for kind in ("detections", "tracks", "filtered", "residuals"))
     suit = tiny_subject / subject["suit"]
-    soma("annotate", "annotate", tiny_subject / subject["atlas"], "--mesh", tiny_subject / subject["uv_mesh"],
-         "--suit", suit, "-o", "annotation.json")
-    soma("detect", "detect", tiny_subject / shot["videos"], "--suit", suit, "-o", "d.zarr")
-    soma("triangulate", "triangulate", "d.zarr", "-o", "t.zarr")
-    soma("filter", "filter", "t.zarr", "-o", "f.zarr")
-    soma("bind", "bind", tiny_subject, "--annotation", "annotation.json", "-o", "c.zarr")
-    soma("residuals", "residuals", "f.zarr", "--bind", "c.zarr", "--motion", motion, "--bvh-units", "m",
-         "-o", "r.zarr")
-    soma("train_linear", "train", "r.zarr", "--bind", "c.zarr", "--arch", "linear", "-o", "linear")
-    soma("train_mlp", "train", "r.zarr", "--bind", "c.zarr", "--arch", "mlp", "--epochs", "1",
+    soma("train_linear", "train", residuals, "--bind", canonical, "--arch", "linear", "-o", "linear")
+    soma("train_mlp", "train", residuals, "--bind", canonical, "--arch", "mlp", "--epochs", "1",
          "--holdout-markers", "0.2", "-o", "mlp")
-    soma("infer", "infer", "linear", "--bind", "c.zarr", "--motion", motion, "--bvh-units", "m", "-o", "p.zarr")
+    soma("infer", "infer", "linear", "--bind", canonical, "--motion", motion, "--bvh-units", "m", "-o", "p.zarr")
     soma("export", "export", "p.zarr", "-f", "obj", "--frames", "0:3", "-o", "export")
     for fmt in ("ply", "pc2", "glb", "png"):
         soma(f"export_{fmt}", "export", "p.zarr", "-f", fmt, "--frames", "0:1" if fmt == "png" else "0:3",
              "--layer", "skin", "--layer", "muscle", "-o", f"export_{fmt}")
-    soma("eval", "eval", "--model", "linear", "--compare", "mlp", "r.zarr", "--bind", "c.zarr",
+    soma("eval", "eval", "--model", "linear", "--compare", "mlp", residuals, "--bind", canonical,
          "--allow-training-shots", "--by-muscle", "--csv", "eval.csv", "-o", "eval.json")
     for fmt in ("trc", "c3d", "csv"):
-        soma(f"export_{fmt}", "export", "f.zarr", "-f", fmt, "-o", f"markers.{fmt}")
+        soma(f"export_{fmt}", "export", filtered, "-f", fmt, "-o", f"markers.{fmt}")
     soma("export_usd", "export", "p.zarr", "-f", "usd", "--frames", "0:3", "-o", "export_usd")
-    soma("export_overlay", "export", "t.zarr", "--videos", tiny_subject / shot["videos"], "-f", "png", "--view",
+    soma("export_overlay", "export", tracks, "--videos", tiny_subject / shot["videos"], "-f", "png", "--view",
          "cam000", "--frames", "0:1", "-o", "export_overlay")
-    paths = {"annotation": work / "annotation.json", "detections": work / "d.zarr", "tracks": work / "t.zarr",
-             "filtered": work / "f.zarr", "canonical": work / "c.zarr", "residuals": work / "r.zarr",
+    paths = {"annotation": annotation, "detections": detections, "tracks": tracks,
+             "filtered": filtered, "canonical": canonical, "residuals": residuals,
              "linear": work / "linear", "mlp": work / "mlp",
              "checkpoint": next((work / "mlp" / "checkpoints").iterdir()), "predictions": work / "p.zarr",
              "export": work / "export", "eval_json": work / "eval.json", "eval_csv": work / "eval.csv",
@@ -80,9 +82,9 @@ def run(tiny_subject, tmp_path_factory):
 
 def info(run, *args):
     """(text, summary): `soma info PATH` and `soma info --json PATH`, both required to succeed."""
-    text = run_soma("info", *args, cwd=run["work"], env=run["env"])
+    text = run_soma_in_process("info", *args, cwd=run["work"], env=run["env"])
     assert text.returncode == 0 and text.stderr == "", text.stderr
-    as_json = run_soma("info", "--json", *args, cwd=run["work"], env=run["env"])
+    as_json = run_soma_in_process("info", "--json", *args, cwd=run["work"], env=run["env"])
     assert as_json.returncode == 0 and as_json.stderr == "", as_json.stderr
     lines = as_json.stdout.strip().splitlines()
     assert len(lines) == 1
@@ -147,7 +149,7 @@ def test_info_model_folders_report_architecture_template_and_training(run):
     assert "held-out markers: 20 % of the markers" in text and "last loss terms: " in text
 
     # --verify checks the weights against the recorded sha256; the checkpoint names its epoch and step
-    r = run_soma("info", "--verify", "--json", run["paths"]["mlp"], env=run["env"])
+    r = run_soma_in_process("info", "--verify", "--json", run["paths"]["mlp"], env=run["env"])
     assert r.returncode == 0 and json.loads(r.stdout)["weights"]["verified"] is True, r.stderr
     _, c = info(run, run["paths"]["checkpoint"])
     assert c["epoch"] == 1 and c["step"] == manifest["steps"] and c["architecture"] == "mlp"
@@ -166,7 +168,7 @@ def test_info_model_folder_of_an_older_soma_is_described_from_what_it_has(run, t
     text, s = info(run, old)
     assert s["architecture"] == "linear" and s["training"] == {} and "controls" not in s
     assert s["weights"]["sha256"] is None and "not recorded" in text and "(no training record)" in text
-    r = run_soma("info", "--verify", old, env=run["env"])
+    r = run_soma_in_process("info", "--verify", old, env=run["env"])
     assert r.returncode == 2 and "records no sha256" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
@@ -191,7 +193,7 @@ def test_info_reads_records_with_fields_of_the_wrong_type_without_failing(run, t
             {**{key: value for key in report}, "rows": [{key: value for key in report["rows"][0]}]}))
         for path in (model, export, tmp_path / f"eval{k}.json"):
             for args in ((path,), ("--json", path)):
-                r = run_soma("info", *args, env=run["env"])
+                r = run_soma_in_process("info", *args, env=run["env"])
                 assert r.returncode in (0, 2) and "internal error" not in r.stderr, (path, value, r.stderr)
 
 
@@ -311,7 +313,7 @@ def test_info_marker_files_and_manifest_lines(run):
     for name, kind in (("train_linear", "model"), ("export", "export"), ("annotate", "annotation"),
                        ("eval", "evaluation")):
         line = json.dumps(run["manifests"][name]) + "\n"
-        r = run_soma("info", "--json", input=line, cwd=run["work"], env=run["env"])
+        r = run_soma_in_process("info", "--json", input=line, cwd=run["work"], env=run["env"])
         assert r.returncode == 0 and json.loads(r.stdout)["kind"] == kind, (name, r.stderr)
 
 
@@ -346,14 +348,14 @@ def test_info_refuses_what_soma_does_not_write_in_one_line(run, tmp_path):
                  "fake.glb"):
         path = tmp_path / name
         for args in ((path,), ("--json", path)):
-            r = run_soma("info", *args, env=run["env"])
+            r = run_soma_in_process("info", *args, env=run["env"])
             lines = r.stderr.strip().splitlines()
             assert r.returncode == 2 and r.stdout == "", (name, r.stderr)
             assert len(lines) == 1 and str(path) in lines[0] and "Traceback" not in r.stderr, (name, r.stderr)
-    r = run_soma("info", tmp_path / "notes.txt", env=run["env"])
+    r = run_soma_in_process("info", tmp_path / "notes.txt", env=run["env"])
     assert "not a file or folder soma writes" in r.stderr
     checkpoints = run["paths"]["mlp"] / "checkpoints"
-    r = run_soma("info", checkpoints, env=run["env"])
+    r = run_soma_in_process("info", checkpoints, env=run["env"])
     assert r.returncode == 2 and f"soma info {run['paths']['mlp']} describes it" in r.stderr, r.stderr
-    r = run_soma("info", "--verify", run["paths"]["export"], env=run["env"])
+    r = run_soma_in_process("info", "--verify", run["paths"]["export"], env=run["env"])
     assert r.returncode == 2 and "--verify applies to stores and model folders" in r.stderr

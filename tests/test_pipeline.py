@@ -91,23 +91,18 @@ def test_pipeline_on_tiny_subject(tiny_subject, pipeline_run):
     assert len(mesh.vertices) == len(skin)
 
 
-def test_info_on_every_store_kind_the_pipeline_writes(tiny_subject, tmp_path):
-    """`soma info` on a store of every kind written so far (detections, tracks, canonical, residuals, truth)."""
+def test_info_on_every_store_kind_the_pipeline_writes(tiny_subject, pipeline_run):
+    """`soma info` (real processes) on a store of every kind the pipeline writes (detections, tracks, canonical,
+    residuals) and on the subject's truth."""
     from conftest import run_soma
 
     env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
-    work = tmp_path / "w"
-    work.mkdir()
+    work = pipeline_run[0]
     shot = json.loads((tiny_subject / "subject.json").read_text())["shots"][0]["name"]
     run = lambda *a: run_soma(*a, cwd=work, env=env)  # noqa: E731
-    assert run("detect", tiny_subject / "shots" / shot / "videos", "--suit", tiny_subject / "suit/suit.json",
-               "-o", "d.zarr").returncode == 0
-    assert run("triangulate", "d.zarr", "-o", "t.zarr").returncode == 0
-    assert run("bind", tiny_subject, "-o", "c.zarr").returncode == 0
-    assert run("residuals", "t.zarr", "--bind", "c.zarr", "--motion", tiny_subject / "shots" / shot / "motion.bvh",
-               "--bvh-units", "m", "-o", "r.zarr").returncode == 0
-    stores = {"detections": work / "d.zarr", "tracks": work / "t.zarr", "canonical": work / "c.zarr",
-              "residuals": work / "r.zarr", "truth": tiny_subject / "truth/truth.zarr"}
+    stores = {"detections": work / f"{shot}.detections.zarr", "tracks": work / f"{shot}.tracks.zarr",
+              "canonical": work / "canonical.zarr", "residuals": work / f"{shot}.residuals.zarr",
+              "truth": tiny_subject / "truth/truth.zarr"}
     for kind, path in stores.items():
         r = run("info", "--json", path)
         assert r.returncode == 0, r.stderr
