@@ -3,6 +3,8 @@ coverage and LBS error it gives.
 
     python benchmarks/synth_paper.py rigs [--suit paper|demo]
     python benchmarks/synth_paper.py build OUT [--shots LIST]
+    python benchmarks/synth_paper.py triangulate DETECTIONS --canonical CANONICAL --work DIR [--before REV]
+        [--before-options "-j 1 --chunk-frames 25"] [--options "..."]
 
 rigs: for candidate studios, the share of marker-frames (6 frames of each of the ten exercises, posed by
 LBS) that the detection model (synthetic.detection_model: black side >= what ArUco needs at the view angle,
@@ -14,6 +16,14 @@ build: `soma synth OUT --preset paper --no-render` timed (wall, CPU of all its p
 before and after: on a shared machine the wall time says as much about the neighbours as about synth),
 then, on --shots (default bicep_curls_1,squats_1), annotate, bind, triangulate, filter, residuals and
 examples/score_capture.py (coverage as the paper counts it, LBS against the truth at the markers).
+
+triangulate: `soma triangulate DETECTIONS --canonical CANONICAL` of one paper-size shot, with this tree's
+code and default settings (plus --options), and, with --before REV, the code of commit REV (its soma_cli
+package, `git archive`d into DIR and run from there) with --before-options (the old code's defaults held
+two workers of 6-7 GB: -j 1 --chunk-frames 25 is what fitted). For each: wall time, CPU time of all its
+processes, the peak resident memory of the main process and of its largest worker (psutil, polled every
+0.1 s), the load average; then the two tracks stores compared (same points missing, n_views, largest
+point difference in mm).
 Results: benchmarks/results/synth_paper.md.
 """
 
@@ -131,7 +141,8 @@ def build(out: Path, shots: str) -> None:
          subject / "suit/suit.json", "-o", out / "annotation.json", "--force")
     soma("bind", subject, "--annotation", out / "annotation.json", "-o", out / "canonical.zarr", "--force")
     for shot in shots.split(","):
-        soma("triangulate", subject / "shots" / shot / "detections.zarr", "-o", out / f"{shot}.tracks.zarr", "--force")
+        soma("triangulate", subject / "shots" / shot / "detections.zarr", "--canonical", out / "canonical.zarr", "-o",
+             out / f"{shot}.tracks.zarr", "--force")
         soma("filter", out / f"{shot}.tracks.zarr", "-o", out / f"{shot}.filtered.zarr", "--force")
         soma("residuals", out / f"{shot}.filtered.zarr", "--bind", out / "canonical.zarr", "--motion",
              subject / "shots" / shot / "motion.bvh", "--bvh-units", "m", "-o", out / f"{shot}.residuals.zarr",
@@ -142,6 +153,96 @@ def build(out: Path, shots: str) -> None:
                     str(subject), str(out)], check=True)
 
 
+def measured_run(command: list[str], env: dict, cwd: Path) -> dict:
+    """Run `command`; wall and CPU seconds (all its processes), peak RSS of the main process and of its
+    largest descendant (worker), peak of their sum, load average before and after."""
+    import psutil
+
+    load = os.getloadavg()[0]
+    cpu_before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    started = time.perf_counter()
+    process = psutil.Popen(command, env=env, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    peaks: dict[int, int] = {}
+    total_peak = 0
+    while process.poll() is None:
+        total = 0
+        try:
+            tree = [process] + process.children(recursive=True)
+        except psutil.NoSuchProcess:
+            tree = []
+        for p in tree:
+            try:
+                rss = p.memory_info().rss
+            except (psutil.NoSuchProcess, psutil.AccessDenied):
+                continue
+            peaks[p.pid] = max(peaks.get(p.pid, 0), rss)
+            total += rss
+        total_peak = max(total_peak, total)
+        time.sleep(0.1)
+    wall = time.perf_counter() - started
+    stderr = process.stderr.read().decode(errors="replace")
+    if process.returncode != 0:
+        raise RuntimeError(f"{' '.join(command)} failed ({process.returncode}):\n{stderr[-2000:]}")
+    cpu_after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (cpu_after.ru_utime - cpu_before.ru_utime) + (cpu_after.ru_stime - cpu_before.ru_stime)
+    workers = [rss for pid, rss in peaks.items() if pid != process.pid]
+    return {"wall_s": wall, "cpu_s": cpu, "main_gb": peaks.get(process.pid, 0) / 1e9,
+            "worker_gb": max(workers) / 1e9 if workers else None, "n_workers": len(workers),
+            "total_gb": total_peak / 1e9, "load": (load, os.getloadavg()[0])}
+
+
+def compare_tracks(before: Path, after: Path) -> str:
+    import zarr
+
+    a, b = zarr.open_group(str(before), mode="r"), zarr.open_group(str(after), mode="r")
+    pa, pb = a["points"][:].astype(np.float64), b["points"][:].astype(np.float64)
+    fa, fb = np.isfinite(pa).all(-1), np.isfinite(pb).all(-1)
+    both = fa & fb
+    distance = np.linalg.norm(pa - pb, axis=-1)[both]
+    error = np.abs(a["reproj_error"][:].astype(np.float64) - b["reproj_error"][:])[both]
+    return (f"points: {int(fa.sum())} before, {int(fb.sum())} after, {int((fa != fb).sum())} present in one only; "
+            f"n_views identical: {np.array_equal(a['n_views'][:], b['n_views'][:])}; points bit-identical: "
+            f"{int((distance == 0).sum())}, differing: {int((distance > 0).sum())}, largest difference "
+            f"{distance.max(initial=0) * 1e3:.2g} mm; largest reprojection-error difference {error.max(initial=0):.2g} px")
+
+
+def triangulate_shot(detections: Path, canonical: Path, work: Path, before: str | None, before_options: str,
+                     options: str) -> None:
+    import shlex
+
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "SOMA_NO_PROGRESS": "1"}
+    runs = []
+    if before:
+        source = work / "before_src"
+        subprocess.run(["rm", "-rf", str(source)], check=True)
+        source.mkdir(parents=True)
+        archive = subprocess.run(["git", "-C", str(repo), "archive", before, "soma_cli"], check=True,
+                                 capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(source)], input=archive, check=True)
+        before_env = {**env, "PYTHONPATH": str(source)}
+        where = subprocess.run([sys.executable, "-c", "import soma_cli; print(soma_cli.__file__)"], env=before_env,
+                               cwd=work, capture_output=True, text=True, check=True).stdout.strip()
+        if not where.startswith(str(source)):
+            raise RuntimeError(f"the code of {before} did not load (soma_cli from {where})")
+        runs.append((f"before ({before}) {before_options}", before_env, shlex.split(before_options),
+                     work / "before.tracks.zarr"))
+    runs.append((f"after (this tree) {options or 'defaults'}", env, shlex.split(options), work / "after.tracks.zarr"))
+    print(f"shot: {detections}\n")
+    print("| code, options | wall | CPU (all processes) | peak RSS main | peak RSS largest worker | peak RSS all | "
+          "load average |")
+    print("|---|---|---|---|---|---|---|")
+    for label, run_env, extra, out in runs:
+        command = [sys.executable, "-m", "soma_cli", "triangulate", str(detections.resolve()), "--canonical",
+                   str(canonical.resolve()), "-o", str(out.resolve()), "--force", *extra]
+        m = measured_run(command, run_env, work)
+        worker = "-" if m["worker_gb"] is None else f"{m['worker_gb']:.2f} GB ({m['n_workers']} workers)"
+        print(f"| {label} | {m['wall_s'] / 60:.1f} min | {m['cpu_s'] / 60:.1f} min | {m['main_gb']:.2f} GB | {worker} | "
+              f"{m['total_gb']:.2f} GB | {m['load'][0]:.1f} -> {m['load'][1]:.1f} |", flush=True)
+    if before:
+        print("\n" + compare_tracks(runs[0][3], runs[1][3]))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="what", required=True)
@@ -150,9 +251,19 @@ def main() -> None:
     b = sub.add_parser("build")
     b.add_argument("out", type=Path)
     b.add_argument("--shots", default="bicep_curls_1,squats_1")
+    t = sub.add_parser("triangulate")
+    t.add_argument("detections", type=Path)
+    t.add_argument("--canonical", type=Path, required=True)
+    t.add_argument("--work", type=Path, required=True)
+    t.add_argument("--before", default=None, help="a commit whose code is measured too")
+    t.add_argument("--before-options", default="-j 1 --chunk-frames 25")
+    t.add_argument("--options", default="")
     args = parser.parse_args()
     if args.what == "rigs":
         rigs(args.suit)
+    elif args.what == "triangulate":
+        args.work.mkdir(parents=True, exist_ok=True)
+        triangulate_shot(args.detections, args.canonical, args.work, args.before, args.before_options, args.options)
     else:
         args.out.mkdir(parents=True, exist_ok=True)
         build(args.out, args.shots)

@@ -420,3 +420,190 @@ def test_assign_instances_at_capture_scale():
     assert np.all(np.isnan(result.positions[count == 2, 2]))
     found = np.isfinite(result.positions[..., 0])
     assert np.max(np.linalg.norm(result.positions - positions, axis=2)[found]) < 0.005
+
+
+# --- lists of views (a capture's points are each seen by a few of many cameras) -------------------
+
+
+def dense_robust_reference(P, points2d, gate_px=4.0, min_views=2, passes=3, hypothesis_views=8):
+    """The robust triangulation's four steps on (C, N) arrays, as soma ran them before it took lists of
+    views, with the textbook DLT (one LAPACK eigh per point): the reference for the list bookkeeping."""
+    from soma_cli.capture.triangulation import _best_pair_candidate, _slot_errors
+
+    n_cameras, n_points = points2d.shape[:2]
+    seen = observed_views(points2d)
+    used = seen.copy()
+    points = np.full((n_points, 3), np.nan)
+    errors = np.full((n_cameras, n_points), np.nan)
+
+    def solve(index):
+        x = np.where(used[:, index, None], points2d[:, index], 0.0)
+        w = used[:, index, None].astype(float)
+        rows = np.concatenate([(x[..., 0:1] * P[:, None, 2] - P[:, None, 0]) * w,
+                               (x[..., 1:2] * P[:, None, 2] - P[:, None, 1]) * w], axis=0).transpose(1, 0, 2)
+        vectors = np.linalg.eigh(rows.transpose(0, 2, 1) @ rows)[1][:, :, 0]
+        points[index] = vectors[:, :3] / vectors[:, 3:]
+        errors[:, index] = reprojection_errors(P, points[index], points2d[:, index])
+
+    def beyond_gate(index):
+        return np.any(used[:, index] & ~(errors[:, index] <= gate_px), axis=0)
+
+    active = np.flatnonzero(used.sum(axis=0) >= min_views)
+    solve(active)
+    suspects = active[beyond_gate(active)]
+    remaining = suspects
+    for _ in range(passes):
+        sub = np.where(used[:, remaining], np.nan_to_num(errors[:, remaining], nan=np.inf), -np.inf)
+        worst = np.argmax(sub, axis=0)
+        bad = (sub[worst, np.arange(remaining.size)] > gate_px) & (used[:, remaining].sum(axis=0) > min_views)
+        if not bad.any():
+            break
+        used[worst[bad], remaining[bad]] = False
+        solve(remaining[bad])
+        remaining = remaining[beyond_gate(remaining)]
+    if suspects.size:
+        order = np.argsort(~seen[:, suspects].T, axis=1, kind="stable")  # each point's seen cameras first
+        slot_camera = order[:, :max(int(seen[:, suspects].sum(axis=0).max()), 1)]
+        slot_valid = np.take_along_axis(seen[:, suspects].T, slot_camera, axis=1)
+        slot_points = points2d[slot_camera, suspects[:, None]]
+        candidate, _ = _best_pair_candidate(P, slot_camera, slot_points, slot_valid, gate_px, hypothesis_views,
+                                            np.random.default_rng(0), extra_candidates=points[suspects])
+        for _ in range(2):
+            slot_errors = _slot_errors(P, slot_camera, slot_points, candidate[:, None, :], slot_valid)[:, 0, :]
+            inliers = slot_valid & (slot_errors <= gate_px)
+            found = inliers.sum(axis=1) >= min_views
+            index = suspects[found]
+            used[:, index] = False
+            g, s = np.nonzero(inliers[found])
+            used[slot_camera[found][g, s], index[g]] = True
+            solve(index)
+            candidate = points[suspects]
+    beyond = used & ~(errors <= gate_px)
+    lost = np.flatnonzero(beyond.any(axis=0))
+    used[beyond] = False
+    solve(lost[used[:, lost].sum(axis=0) >= min_views])
+    failed = (used.sum(axis=0) < min_views) | np.any(used & ~(errors <= gate_px), axis=0)
+    failed |= ~np.all(np.isfinite(points), axis=1)
+    used[:, failed] = False
+    points[failed] = np.nan
+    return points, used
+
+
+def sparse_scene(n_cameras, n_points, views_per_point, seed, outliers=0.0, distorted=False):
+    """Points in the 1 x 1 x 1.6 m volume, each seen by `views_per_point` (an int, or a (low, high) range)
+    random cameras of a ring of `n_cameras`: the views as lists (point, camera, pixels), shuffled."""
+    K, dist, R, t = make_rig(n_cameras=n_cameras, distorted=distorted)
+    rng = np.random.default_rng(seed)
+    truth = rng.uniform([-0.5, -0.5, 0.2], [0.5, 0.5, 1.8], size=(n_points, 3))
+    low, high = (views_per_point, views_per_point) if np.isscalar(views_per_point) else views_per_point
+    count = rng.integers(low, high + 1, n_points)
+    point = np.repeat(np.arange(n_points), count)
+    rank = np.arange(point.size) - np.repeat(np.cumsum(count) - count, count)
+    if n_cameras <= 100:
+        camera = np.argsort(rng.random((n_points, n_cameras)), axis=1)[point, rank]  # distinct cameras per point
+    else:  # increasing offsets from a random first camera, < n_cameras in all: distinct, without (N, C) arrays
+        offsets = np.cumsum(rng.integers(1, n_cameras // high, (n_points, high)), axis=1) - 1
+        camera = (rng.integers(0, n_cameras, n_points)[point] + offsets[point, rank]) % n_cameras
+    pixels = camera_model.project(truth[point][:, None, :], K[camera], dist[camera], R[camera], t[camera])[:, 0]
+    pixels += rng.normal(0, NOISE_PX, pixels.shape)
+    gross = rng.random(point.size) < outliers
+    pixels[gross] = rng.uniform([0, 0], [WIDTH, HEIGHT], size=(int(gross.sum()), 2))
+    order = rng.permutation(point.size)
+    return K, dist, R, t, truth, point[order], camera[order], pixels[order], gross[order]
+
+
+def test_view_lists_match_the_dense_reference():
+    """triangulate_robust_views on shuffled lists of views picks exactly the views of the (C, N) formulation
+    (2 to 14 views of 24 cameras per point, so the hypothesis step also draws random subsets of 8), and its
+    points are the textbook DLT's of those views."""
+    from soma_cli.capture.triangulation import triangulate_robust_views
+
+    K, dist, R, t, truth, point, camera, pixels, gross = sparse_scene(24, 3000, (2, 14), seed=11, outliers=0.05)
+    P = camera_model.projection_matrices(K, R, t)
+    dense = np.full((24, 3000, 2), np.nan)
+    dense[camera, point] = pixels
+    expected_points, expected_used = dense_robust_reference(P, dense)
+    result = triangulate_robust_views(P, point, camera, pixels, 3000)
+    used = np.zeros((24, 3000), dtype=bool)
+    used[camera, point] = result.used
+    assert np.array_equal(used, expected_used)
+    assert np.array_equal(result.n_views, expected_used.sum(axis=0))
+    found = np.isfinite(expected_points[:, 0])
+    assert np.array_equal(np.isfinite(result.points[:, 0]), found) and found.mean() > 0.9
+    assert np.max(np.abs(result.points[found] - expected_points[found])) < 1e-9
+    assert np.median(np.linalg.norm(result.points[found] - truth[found], axis=1)) < 1e-3
+    assert np.mean(gross[result.used]) < 0.002
+    # the (C, N) entry point is the same computation
+    dense_result = triangulate_robust(P, dense)
+    assert np.array_equal(dense_result.used, used)
+    np.testing.assert_array_equal(dense_result.points, result.points)
+    # and the views of a point may come in any order
+    again = triangulate_robust_views(P, point[::-1], camera[::-1], pixels[::-1], 3000)
+    assert np.array_equal(again.used[::-1], result.used)
+    np.testing.assert_array_equal(again.points, result.points)
+
+
+def test_view_lists_memory_goes_with_the_views():
+    """20,000 points seen by 6 of 2,000 cameras each: (C, N, 2) arrays of them would take 640 MB; the lists
+    of the 120,000 views are triangulated (undistortion, robust DLT, refinement) in a small fraction of it,
+    as exactly as with few cameras."""
+    import tracemalloc
+
+    from soma_cli.capture.triangulation import triangulate_view_lists
+
+    n_cameras, n_points = 2000, 20_000
+    K, dist, R, t, truth, point, camera, pixels, _ = sparse_scene(n_cameras, n_points, 6, seed=12, distorted=True)
+    tracemalloc.start()
+    try:
+        result = triangulate_view_lists(pixels, point, camera, n_points, K, dist, R, t)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    dense_bytes = n_cameras * n_points * 2 * 8
+    print(f"\nlists of {point.size} views of {n_cameras} cameras: peak {peak / 1e6:.0f} MB "
+          f"(one (C, N, 2) array: {dense_bytes / 1e6:.0f} MB)")
+    assert peak < dense_bytes / 5  # (measured: 62 MB)
+    error_mm = 1000 * np.linalg.norm(result.points - truth, axis=1)
+    assert np.all(np.isfinite(error_mm)) and np.all(result.n_views == 6)
+    assert np.median(error_mm) < 1.0 and np.percentile(error_mm, 99) < 5.0  # 0.3 px noise, as the 8-camera rig
+    assert np.median(result.rms_error) < 0.5
+
+
+def test_view_lists_reject_two_views_of_one_point_by_one_camera():
+    from soma_cli.capture.triangulation import triangulate_robust_views
+
+    K, dist, R, t = make_rig(distorted=False)
+    P = camera_model.projection_matrices(K, R, t)
+    with pytest.raises(ValueError, match="two views of one point"):
+        triangulate_robust_views(P, np.array([0, 0, 0]), np.array([1, 2, 1]), np.zeros((3, 2)), 1)
+    with pytest.raises(ValueError, match="point indices"):
+        triangulate_robust_views(P, np.array([0, 5]), np.array([1, 2]), np.zeros((2, 2)), 3)
+
+
+def test_instance_priors_follow_a_rigid_motion_once_per_frame_and_copy(monkeypatch):
+    """The reference shape moved rigidly in every frame: each copy's predicted centroid is the moved
+    reference centroid, whichever rows ask for it and however the fits are split into blocks."""
+    from soma_cli.capture import tracks
+
+    rng = np.random.default_rng(13)
+    n_markers, n_frames = 120, 4
+    ids = np.r_[np.arange(80), np.arange(20), np.arange(20)]  # ids 0-19 printed three times
+    instances = np.r_[np.zeros(80, int), np.ones(20, int), np.full(20, 2)]
+    suit = tracks.SuitMarkers(ids, instances)
+    centres = rng.uniform(-0.4, 0.4, (n_markers, 3))
+    corners = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]) * 0.005
+    reference = (centres[:, None] + corners).reshape(-1, 3)
+    rotations = np.linalg.qr(rng.normal(size=(n_frames, 3, 3)))[0]
+    rotations *= np.sign(np.linalg.det(rotations))[:, None, None]
+    shifts = rng.normal(0, 0.3, (n_frames, 3))
+    current = np.einsum("fij,lj->fli", rotations, reference) + shifts[:, None]
+    current[:, 4 * 80:] = np.nan  # the repeated ids' markers are not reconstructed yet
+    # 10 rows per (frame, repeated id), as a paper-size frame has
+    frame = np.repeat(np.arange(n_frames), 20 * 10)
+    marker_id = np.tile(np.repeat(np.arange(20), 10), n_frames)
+    candidates = suit.by_id[marker_id]
+    monkeypatch.setattr(tracks, "_PRIOR_FITS_PER_BLOCK", 7)
+    priors = tracks.instance_priors(reference, current, frame, candidates, suit)
+    expected = np.einsum("rij,rkj->rki", rotations[frame], tracks.marker_centroids(reference)[candidates]) \
+        + shifts[frame][:, None]
+    assert np.max(np.abs(priors - expected)) < 1e-9

@@ -42,6 +42,7 @@ DEFAULT_HYPOTHESIS_VIEWS = 8
 # of the depth (metres), so 1 um is far inside its linear range and far above rounding.
 JACOBIAN_STEP_M = 1e-6
 _DLT_BLOCK_ROWS = 1 << 21  # rows (views x points) per step of `_solve_dlt`: temporaries stay ~100 MB
+_REFINE_VIEWS_PER_BLOCK = 1 << 15  # views per block of `_refine_views`: temporaries ~1 MB each
 _SLOT_ERRORS_PER_BLOCK = 1 << 20  # (slot, candidate) pairs per step of `_slot_errors`: ~25 MB a temporary
 
 
@@ -666,14 +667,29 @@ def _refine_views(points3d: np.ndarray, point: np.ndarray, camera: np.ndarray, p
     candidates = np.flatnonzero(refinable)
     if candidates.size == 0:
         return refined, rms
-    # views in point-major order, so each point's views are one contiguous segment
+    # views in point-major order, so each point's views are one contiguous segment, and blocks of whole
+    # points of at most _REFINE_VIEWS_PER_BLOCK views (the points are independent)
     views = np.flatnonzero(refinable[point])
-    views = _ViewSet(np.searchsorted(candidates, point[views]), camera[views], pixels[views], *rig)
-    current = refined[candidates]
+    view_point = np.searchsorted(candidates, point[views])
+    view_starts = np.searchsorted(view_point, np.arange(candidates.size + 1))
+    block_starts = np.unique(np.searchsorted(view_starts, np.arange(0, views.size, _REFINE_VIEWS_PER_BLOCK),
+                                             side="right") - 1)
+    for a, b in zip(block_starts, np.r_[block_starts[1:], candidates.size]):
+        v = views[view_starts[a]:view_starts[b]]
+        block = _ViewSet(view_point[view_starts[a]:view_starts[b]] - a, camera[v], pixels[v], *rig)
+        refined[candidates[a:b]], rms[candidates[a:b]] = _levenberg_marquardt(refined[candidates[a:b]], block,
+                                                                              iterations)
+    return refined, rms
+
+
+def _levenberg_marquardt(current: np.ndarray, views: "_ViewSet", iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """The iterations of `refine_reprojection` for points current (M, 3) (a copy is refined) seen by `views`
+    (every point has >= 2) -> (points (M, 3), rms_error (M,))."""
+    current = current.copy()
     residual = views.residuals(current)
     current_cost = views.cost(residual)
-    damping = np.full(candidates.size, 1e-3)
-    active = np.ones(candidates.size, dtype=bool)
+    damping = np.full(current.shape[0], 1e-3)
+    active = np.ones(current.shape[0], dtype=bool)
     for _ in range(iterations):
         moving = np.flatnonzero(active)
         if moving.size == 0:
@@ -705,9 +721,7 @@ def _refine_views(points3d: np.ndarray, point: np.ndarray, camera: np.ndarray, p
         damping[moving] = np.where(better, damping[moving] / 10, damping[moving] * 10)
         small_step = np.max(np.abs(delta), axis=1) < 1e-8
         active[moving] = finite & ~(better & small_step) & (damping[moving] <= 1e8)
-    refined[candidates] = current
-    rms[candidates] = np.sqrt(current_cost / views.counts)
-    return refined, rms
+    return current, np.sqrt(current_cost / views.counts)
 
 
 class _ViewSet:
