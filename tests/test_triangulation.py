@@ -607,3 +607,32 @@ def test_instance_priors_follow_a_rigid_motion_once_per_frame_and_copy(monkeypat
     expected = np.einsum("rij,rkj->rki", rotations[frame], tracks.marker_centroids(reference)[candidates]) \
         + shifts[frame][:, None]
     assert np.max(np.abs(priors - expected)) < 1e-9
+
+
+def test_worker_count_fits_the_memory(monkeypatch):
+    """runtime.memory's rule: as many workers as asked where they fit in 3/4 of the available memory at their
+    estimated peak each, fewer where not, never none; the triangulate stage sizes a worker by its largest
+    chunk of detections (capture.tracks.chunk_memory_bytes)."""
+    from soma_cli.capture.tracks import chunk_memory_bytes
+    from soma_cli.pipeline import triangulate as stage
+    from soma_cli.runtime import memory, parallel
+
+    assert memory.workers_within_memory(16, 1.4e9, available=24e9) == 12
+    assert memory.workers_within_memory(2, 1.4e9, available=24e9) == 2
+    assert memory.workers_within_memory(2, 7.3e9, available=12e9) == 1
+    assert memory.workers_within_memory(4, 50e9, available=8e9) == 1
+    assert memory.workers_within_memory(3, 1e9, available=None) in (1, 2, 3)
+    available = memory.available_memory_bytes()
+    assert available is None or available > 0
+    # a paper-size chunk of 64 frames (~1.38 M detections) is estimated at 1.4 GB, measured 1.2-1.3 GB
+    assert 1.3e9 < chunk_memory_bytes(1_378_407) < 1.5e9
+    # offsets of 3 cameras x 10 frames: 100 rows a frame and camera, but 2,000 in frame 7 of camera 1
+    rows = np.full((3, 10), 100)
+    rows[1, 7] = 2000
+    offsets = np.concatenate([np.zeros((3, 1), int), np.cumsum(rows, axis=1)], axis=1)
+    monkeypatch.setattr(parallel, "default_workers", lambda n_tasks=None: 8)
+    largest = chunk_memory_bytes(100 * 3 * 4 + 1900)  # the chunk of frames 4-7
+    monkeypatch.setattr(memory, "available_memory_bytes", lambda: int(3 * largest / 0.75) + 1)
+    assert stage._workers_for_memory(offsets, 10, 4, n_tasks=3) == 3
+    monkeypatch.setattr(memory, "available_memory_bytes", lambda: int(100 * largest))
+    assert stage._workers_for_memory(offsets, 10, 4, n_tasks=3) is None  # the default: all fit

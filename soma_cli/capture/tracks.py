@@ -308,6 +308,19 @@ def _reported_twice(frame: np.ndarray, camera: np.ndarray, marker: np.ndarray) -
     return count[inverse.ravel()] > 1
 
 
+# The peak memory of a process triangulating one time chunk (reading its rows included), an affine function
+# of the chunk's detections: measured on a paper-size shot (120 cameras, 2,310 markers, ~21,500 detections a
+# frame: benchmarks/results/synth_paper.md), 0.67 GB at 25 frames and 1.19-1.28 GB at 64; rounded up.
+CHUNK_MEMORY_FIXED_BYTES = 500e6
+CHUNK_MEMORY_BYTES_PER_ROW = 650.0
+
+
+def chunk_memory_bytes(n_rows: int) -> float:
+    """Estimated peak memory (bytes) of `triangulate_frames` on a chunk of n_rows detections, with the process
+    that reads them (see CHUNK_MEMORY_FIXED_BYTES): what a worker count must leave room for."""
+    return CHUNK_MEMORY_FIXED_BYTES + CHUNK_MEMORY_BYTES_PER_ROW * max(0, int(n_rows))
+
+
 # --- rows -> per-point views -> triangulation ----------------------------------------------------
 
 

@@ -107,6 +107,8 @@ def triangulate(detections: Path | None = None, *, out: Path | None = None, forc
                 counts[name] += value
             histogram[np.asarray(record["bins"], dtype=np.int64)] += np.asarray(record["bin_counts"], dtype=np.int64)
             reconstructed += sum(record["bin_counts"])
+        if workers is None and scheduler_address(scheduler) is None and pending:
+            workers = _workers_for_memory(offsets, n_frames, chunk_frames, len(pending))
         with log.progress("triangulating", total=sum(tasks[i].stop - tasks[i].start for i in pending),
                           unit="frames") as advance:
             for position, result in run_tasks(triangulate_chunk, [tasks[i] for i in pending], workers=workers,
@@ -154,6 +156,26 @@ def triangulate(detections: Path | None = None, *, out: Path | None = None, forc
             "reconstructed_fraction": round(reconstructed / max(total, 1), 6),
             "median_reproj_error_px": None if median is None else round(median, 3)}
 
+
+
+def _workers_for_memory(offsets, n_frames: int, chunk_frames: int, n_tasks: int) -> int | None:
+    """The default worker count (None) unless fewer workers must share the memory available: each holds one
+    chunk at a time, the largest estimated by capture.tracks.chunk_memory_bytes (runtime.memory's rule)."""
+    import numpy as np
+
+    from soma_cli.capture.tracks import chunk_memory_bytes
+    from soma_cli.runtime.memory import available_memory_bytes, workers_within_memory
+    from soma_cli.runtime.parallel import default_workers
+
+    bounds = np.r_[np.arange(0, n_frames, chunk_frames), n_frames]
+    largest = int(np.max(np.sum(np.diff(offsets[:, bounds], axis=1), axis=0)))
+    wanted, available = default_workers(n_tasks), available_memory_bytes()
+    count = workers_within_memory(wanted, chunk_memory_bytes(largest), available)
+    if count == wanted:
+        return None
+    log.info(f"triangulating with {count} workers, not {wanted}: a chunk of {largest} detections takes "
+             f"~{chunk_memory_bytes(largest) / 1e9:.1f} GB and {available / 1e9:.1f} GB are available")
+    return count
 
 
 # --- one time chunk (runs in a worker process) -------------------------------------------------------

@@ -8,6 +8,10 @@ single arena the threads of OpenCV and the video decoder queue on its lock. Larg
 (glibc maps them directly). The measurements behind these choices are in
 benchmarks/results/history-from-docstrings.md; benchmarks/scale.py measures every stage's peak memory.
 A MALLOC_ARENA_MAX set in the environment is the user's choice and is kept.
+
+`workers_within_memory(workers, bytes_per_worker)`: the worker count a stage may start without running the
+machine out of memory, from the stage's estimate of one worker's peak (e.g. capture.tracks.chunk_memory_bytes)
+and the memory available now.
 """
 
 from __future__ import annotations
@@ -40,3 +44,46 @@ def limit_malloc_arenas(arenas: int | None = None) -> bool:
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
     return mallopt(_M_ARENA_MAX, int(arenas)) == 1
+
+
+# A worker's estimate is a measured peak; the rest of the machine (the parent, the page cache a run reads
+# through, other programs started meanwhile) needs room too.
+MEMORY_SHARE_FOR_WORKERS = 0.75
+WORKERS_MEMORY_RULE = (f"no more workers than fit, at their estimated peak memory each, in "
+                       f"{MEMORY_SHARE_FOR_WORKERS:.0%} of the memory available")
+
+
+def available_memory_bytes() -> int | None:
+    """Memory this process may still take: the kernel's MemAvailable (/proc/meminfo), or less where a cgroup v2
+    limit (memory.max - memory.current: a container's) leaves less; None where neither can be read (not Linux)."""
+    available = None
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    available = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        with open("/sys/fs/cgroup/memory.max") as limit_file, open("/sys/fs/cgroup/memory.current") as used_file:
+            limit = limit_file.read().strip()
+            if limit != "max":
+                left = max(0, int(limit) - int(used_file.read().strip()))
+                available = left if available is None else min(available, left)
+    except (OSError, ValueError):
+        pass
+    return available
+
+
+def workers_within_memory(workers: int, bytes_per_worker: float, available: int | None = None) -> int:
+    """WORKERS_MEMORY_RULE: `workers` (>= 1), fewer where that many would not fit at `bytes_per_worker` each in
+    MEMORY_SHARE_FOR_WORKERS of `available` bytes (None: `available_memory_bytes()`; when that is unknown too,
+    `workers`); never fewer than 1."""
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if available is None:
+        available = available_memory_bytes()
+    if available is None or bytes_per_worker <= 0:
+        return workers
+    return max(1, min(workers, int(MEMORY_SHARE_FOR_WORKERS * available // bytes_per_worker)))
