@@ -8,8 +8,8 @@ from typing import Optional
 
 import typer
 
-from soma_cli.commands.options import force_option, inverted_option, out_option
-from soma_cli.anatomy.atlas import DEFAULT_SNAP_PX
+from soma_cli.commands.options import (force_option, host_option, inverted_option, out_option, port_option,
+                                       snap_px_option, suit_option)
 from soma_cli.pipeline.annotate import DEFAULT_HOST
 
 
@@ -18,8 +18,8 @@ def annotate(
                                  help="The texture atlas image of the bind scan (8-bit PNG or JPEG)."),
     mesh: Path = typer.Option(..., "--mesh", metavar="MESH.obj", show_default=False,
                               help="The bind skin mesh the atlas belongs to: OBJ with UVs (faces v/vt)."),
-    suit: Path = typer.Option(..., "--suit", metavar="SUIT.json", show_default=False,
-                              help="The suit file: dictionary and markers (id, instance)."),
+    suit: Path = suit_option(
+        "The suit file: dictionary and markers (id, instance).", required=True),
     manual: Optional[Path] = typer.Option(
         None, "--manual", metavar="FILE", show_default=False,
         help="Corners given by hand (annotation JSON; a marker may span several records, corners may be null), "
@@ -27,21 +27,18 @@ def annotate(
     out: Optional[Path] = out_option('OUT.json', 'The annotation JSON to write. Default: beside ATLAS, named ATLAS_NAME.annotation.json.'),
     force: bool = force_option('Overwrite OUT if it exists.'),
     inverted: bool = inverted_option('The markers are printed white on black.'),
-    snap_px: float = typer.Option(
-        DEFAULT_SNAP_PX, "--snap-px", metavar="PX", min=0.0,
-        help="A corner off every UV triangle by at most this many atlas pixels (a seam, the border of a chart) "
-             "counts as on the nearest one; farther, it lies in the padding and is refused."),
+    snap_px: float = snap_px_option(
+        "A corner off every UV triangle by at most this many atlas pixels (a seam, the border of a chart) "
+        "counts as on the nearest one; farther, it lies in the padding and is refused."),
     serve: bool = typer.Option(
         False, "--serve",
         help="Open the web annotation tool: the atlas with the detected markers outlined and the missing ones listed; "
              "click the four corners of a missing marker, pick its id/instance, Save or Finish."),
-    port: Optional[int] = typer.Option(
-        None, "--port", metavar="PORT", min=0, max=65535, show_default=False,
-        help="With --serve: the TCP port (default 0: a free port; the address is printed on stderr)."),
-    host: Optional[str] = typer.Option(
-        None, "--host", metavar="ADDRESS", show_default=False,
-        help=f"With --serve: the address to listen on (default {DEFAULT_HOST}, this machine only). Any other "
-             "address lets other machines read the atlas and write OUT; a warning is printed."),
+    port: Optional[int] = port_option(
+        None, "With --serve: the TCP port (default 0: a free port; the address is printed on stderr)."),
+    host: Optional[str] = host_option(
+        None, f"With --serve: the address to listen on (default {DEFAULT_HOST}, this machine only). Any other "
+        "address lets other machines read the atlas and write OUT; a warning is printed."),
     once: bool = typer.Option(False, "--once", help="With --serve: stop after the first successful save."),
 ) -> None:
     """Locate the suit's markers in the texture atlas of the bind scan, detected and given by hand (paper 3.2).

@@ -7,8 +7,8 @@ from typing import Optional
 
 import typer
 
-from soma_cli.anatomy.atlas import DEFAULT_SNAP_PX
-from soma_cli.commands.options import bvh_units_option, force_option, inverted_option, out_option
+from soma_cli.commands.options import (bvh_units_option, force_option, inverted_option, out_option, snap_px_option,
+                                       suit_option)
 
 
 def bind(
@@ -34,8 +34,8 @@ def bind(
     uv_mesh: Optional[Path] = typer.Option(
         None, "--uv-mesh", metavar="MESH.obj", show_default=False,
         help="The skin mesh with the texture atlas UVs (faces v/vt): same faces and vertices as --skin."),
-    suit: Optional[Path] = typer.Option(None, "--suit", metavar="SUIT.json", show_default=False,
-                                        help="The suit: dictionary and markers (id, instance) in suit order."),
+    suit: Optional[Path] = suit_option(
+        "The suit: dictionary and markers (id, instance) in suit order."),
     atlas: Optional[Path] = typer.Option(
         None, "--atlas", metavar="IMAGE", show_default=False,
         help="The suit's texture atlas image (searched for markers when no annotation is given). Default: the "
@@ -46,10 +46,9 @@ def bind(
              "beside the atlas when it exists, else the atlas is searched for markers here (missing markers stay "
              "unbound, with a warning)."),
     bvh_units: str = bvh_units_option("the skeleton BVH"),
-    snap_px: float = typer.Option(
-        DEFAULT_SNAP_PX, "--snap-px", metavar="PX", min=0.0,
-        help="A corner off every UV triangle by at most this many atlas pixels (a seam, a chart border) is placed "
-             "on the nearest triangle; farther is an error."),
+    snap_px: float = snap_px_option(
+        "A corner off every UV triangle by at most this many atlas pixels (a seam, a chart border) is placed "
+        "on the nearest triangle; farther is an error."),
     inverted: bool = inverted_option('Atlas search: the markers are printed white on black.'),
     out: Optional[Path] = out_option('OUT.zarr', 'The canonical store to write. Default: SUBJECT.canonical.zarr beside the subject folder (or beside the skin mesh).'),
     force: bool = force_option('Replace the output if it exists.'),

@@ -7,8 +7,8 @@ from typing import List, Optional
 
 import typer
 
-from soma_cli.commands.options import (force_option, inverted_option, out_option, scheduler_option, task_frames_option,
-                                       workers_option)
+from soma_cli.commands.options import (dictionary_option, force_option, fps_option, inverted_option, out_option,
+                                       scheduler_option, task_frames_option, workers_option)
 
 
 def calibrate(
@@ -34,8 +34,8 @@ def calibrate(
                                       help="Side of one square, metres (sets the calibration's scale)."),
     marker_size: Optional[float] = typer.Option(None, "--marker-size", metavar="M", show_default=False,
                                                 help="Side of a ChArUco board's markers, metres."),
-    dictionary: str = typer.Option("DICT_4X4_1000", "--dictionary", metavar="NAME",
-                                   help="ArUco dictionary of a ChArUco board (an OpenCV predefined name)."),
+    dictionary: str = dictionary_option(
+        "DICT_4X4_1000", "ArUco dictionary of a ChArUco board (an OpenCV predefined name)."),
     inverted: bool = inverted_option('The board is printed white on black.'),
     legacy_pattern: bool = typer.Option(
         False, "--legacy-pattern",
@@ -59,8 +59,8 @@ def calibrate(
         None, "--origin-frame", metavar="N", show_default=False,
         help="The frame whose board defines the world: origin at its first inner corner, x along its rows, z "
              "out of its printed face. Default: the frame in which the most cameras see the board."),
-    fps: Optional[float] = typer.Option(None, "--fps", metavar="HZ", show_default=False,
-                                        help="Frame rate recorded in the calibration (default: the videos')."),
+    fps: Optional[float] = fps_option(
+        "Frame rate recorded in the calibration (default: the videos')."),
     workers: Optional[int] = workers_option("tasks"),
     scheduler: Optional[str] = scheduler_option("tasks", "the input videos or image folders"),
     task_frames: Optional[int] = task_frames_option(

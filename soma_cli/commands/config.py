@@ -13,7 +13,7 @@ from typing import List, Optional
 
 import typer
 
-from soma_cli.commands.options import RENAMED_OPTIONS
+from soma_cli.commands.options import RENAMED_OPTIONS, json_option
 from soma_cli.errors import InputError
 from soma_cli.runtime import log
 from soma_cli.formats.project_file import CONFIG_NAME, DEFAULTS_TABLE
@@ -137,7 +137,7 @@ def config(
     commands: Optional[List[str]] = typer.Argument(
         None, metavar="[COMMAND]...", show_default=False,
         help="Commands to show (default: all)."),
-    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout instead of TOML."),
+    as_json: bool = json_option("Print one JSON object on stdout instead of TOML."),
 ) -> None:
     """Print the settings in effect: every option's value and where it comes from.
 

@@ -7,8 +7,9 @@ from typing import List, Optional
 
 import typer
 
-from soma_cli.capture.gaps import PAPER_MAX_GAP
-from soma_cli.commands.options import force_option, inverted_option, out_option, scheduler_option, workers_option
+from soma_cli.commands.options import (cameras_option, dictionary_option, force_option, fps_option, inverted_option,
+                                       max_gap_option, out_option, resume_option, scheduler_option, suit_option,
+                                       task_frames_option, workers_option)
 from soma_cli.pipeline.detect import DEFAULT_CORNER_REFINEMENT, DEFAULT_TASK_FRAMES, DEFAULT_THRESHOLD_WINDOWS
 
 
@@ -20,26 +21,22 @@ def detect(
              "--openpose: one OpenPose JSON folder per camera, or a folder of them."),
     out: Optional[Path] = out_option(None, 'Output detections store. Default: beside the input, named after it (videos/ -> videos.detections.zarr; several files: after their folder).'),
     force: bool = force_option('Replace the output if it exists.'),
-    resume: bool = typer.Option(
-        False, "--resume",
-        help="Continue an unfinished run with the same inputs and options (killed, or interrupted while "
-             "running with --resume): finished tasks are not redone and the store is the same as an "
-             "uninterrupted run's."),
-    cameras: Optional[Path] = typer.Option(
-        None, "--cameras", metavar="FILE", show_default=False,
-        help="Camera calibration (soma cameras JSON, calibration TOML or OpenCV YAML). Default: the first "
-             "cameras.json, calibration.toml or camera_array.toml (caliscope) in the inputs' folder or up to "
-             "three folders above it, or in their calibration/ folder (anipose's calibration.toml, Pose2Sim's "
-             "Calib*.toml)."),
-    suit: Optional[Path] = typer.Option(
-        None, "--suit", metavar="SUIT.json", show_default=False,
-        help="The suit's marker list (soma-suit JSON); its dictionary is the default --dictionary. Without "
-             "it every id of the dictionary is one marker (landmark 4 id + corner)."),
-    dictionary: Optional[str] = typer.Option(
-        None, "--dictionary", metavar="NAME|FILE.yml", show_default=False,
-        help="ArUco dictionary: an OpenCV predefined name (DICT_4X4_1000, DICT_6X6_250, ...) or a custom "
-             "dictionary file written by OpenCV (nmarkers, markersize, marker_0 ...). Default: the suit's, "
-             "else DICT_4X4_1000."),
+    resume: bool = resume_option(
+        "Continue an unfinished run with the same inputs and options (killed, or interrupted while "
+        "running with --resume): finished tasks are not redone and the store is the same as an "
+        "uninterrupted run's."),
+    cameras: Optional[Path] = cameras_option(
+        "Camera calibration (soma cameras JSON, calibration TOML or OpenCV YAML). Default: the first "
+        "cameras.json, calibration.toml or camera_array.toml (caliscope) in the inputs' folder or up to "
+        "three folders above it, or in their calibration/ folder (anipose's calibration.toml, Pose2Sim's "
+        "Calib*.toml)."),
+    suit: Optional[Path] = suit_option(
+        "The suit's marker list (soma-suit JSON); its dictionary is the default --dictionary. Without "
+        "it every id of the dictionary is one marker (landmark 4 id + corner)."),
+    dictionary: Optional[str] = dictionary_option(
+        None, "ArUco dictionary: an OpenCV predefined name (DICT_4X4_1000, DICT_6X6_250, ...) or a custom "
+        "dictionary file written by OpenCV (nmarkers, markersize, marker_0 ...). Default: the suit's, "
+        "else DICT_4X4_1000.", metavar="NAME|FILE.yml"),
     inverted: bool = inverted_option('Also find white-on-black markers.'),
     threshold_windows: str = typer.Option(
         ",".join(map(str, DEFAULT_THRESHOLD_WINDOWS)), "--threshold-windows", metavar="PX[,PX...]",
@@ -52,23 +49,20 @@ def detect(
              "read again from them (see Detection). none: OpenCV's detections as they are (its ids and "
              "integer contour corners, ~0.5 px inside the edges, quality unknown), e.g. to reproduce "
              "OpenCV's or a peer's numbers."),
-    max_gap: int = typer.Option(
-        PAPER_MAX_GAP, "--max-gap", metavar="FRAMES", min=0,
-        help="Fill dropouts of a marker of at most this many frames in each camera by linear "
-             "interpolation (the paper's tau_max = 2); 0 turns gap filling off."),
-    fps: Optional[float] = typer.Option(
-        None, "--fps", metavar="HZ", show_default=False,
-        help="Frame rate. Default: the videos', else the calibration's; needed for image folders and "
-             "OpenPose folders when the calibration does not say."),
+    max_gap: int = max_gap_option(
+        "Fill dropouts of a marker of at most this many frames in each camera by linear "
+        "interpolation (the paper's tau_max = 2); 0 turns gap filling off."),
+    fps: Optional[float] = fps_option(
+        "Frame rate. Default: the videos', else the calibration's; needed for image folders and "
+        "OpenPose folders when the calibration does not say."),
     openpose: bool = typer.Option(
         False, "--openpose",
         help="The inputs are OpenPose/Pose2Sim keypoint JSON folders (cam01_json/cam01.0000.json ...): "
              "import them instead of detecting markers."),
     workers: Optional[int] = workers_option("tasks"),
     scheduler: Optional[str] = scheduler_option("tasks", "the input videos or image folders"),
-    task_frames: int = typer.Option(
-        DEFAULT_TASK_FRAMES, "--task-frames", metavar="N", min=1,
-        help="Frames per task: the unit of parallel work and of --resume."),
+    task_frames: int = task_frames_option(
+        "Frames per task: the unit of parallel work and of --resume.", default=DEFAULT_TASK_FRAMES),
 ) -> None:
     """Detect the ArUco markers of every frame of every camera into a detections store (paper Sec. 3.3).
 

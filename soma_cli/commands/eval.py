@@ -13,7 +13,9 @@ from typing import List, Optional
 
 import typer
 
-from soma_cli.commands.options import bind_option, device_option, force_option, out_option, scheduler_option
+from soma_cli.commands.options import (bind_option, chunk_frames_option, device_option, force_option, model_option,
+                                       out_option, scheduler_option, task_frames_option, threads_option,
+                                       workers_option)
 from soma_cli.errors import InputError
 from soma_cli.pipeline.evaluate import (DEFAULT_CHUNK_FRAMES, DEFAULT_THREADS, HISTOGRAM_PNG, MUSCLES_PNG,
                                         TASK_VERTEX_FRAMES)
@@ -24,9 +26,8 @@ def evaluate(
         None, metavar="RESIDUALS...", show_default=False,
         help="Residuals stores (soma residuals) of the shots to evaluate on. Omitted: read from stdin, one per "
              "line: residuals manifest lines (other kinds are skipped) or plain paths."),
-    model: Optional[Path] = typer.Option(
-        None, "--model", "-m", metavar="MODEL", show_default=False,
-        help="The model folder to evaluate (soma train). Omitted: the last model manifest line on stdin."),
+    model: Optional[Path] = model_option(
+        "The model folder to evaluate (soma train). Omitted: the last model manifest line on stdin."),
     compare: Optional[List[Path]] = typer.Option(
         None, "--compare", metavar="OTHER_MODEL", show_default=False,
         help="Another model folder of the same template (an ablation, another architecture), evaluated in the "
@@ -47,21 +48,17 @@ def evaluate(
         None, "--plots", metavar="DIR", show_default=False,
         help=f"Write figures into DIR (created if needed): {HISTOGRAM_PNG} (distribution of the posed marker "
              f"errors, LBS against each model) and {MUSCLES_PNG} (MPME per muscle)."),
-    chunk_frames: int = typer.Option(DEFAULT_CHUNK_FRAMES, "--chunk-frames", metavar="N", min=1,
-                                     help="Frames per time chunk (memory: about 30 x N x vertices x 8 bytes)."),
-    threads: int = typer.Option(DEFAULT_THREADS, "--threads", metavar="N", min=1,
-                                help="CPU threads of torch in each worker process (more pay off only on an idle "
-                                     "many-core machine)."),
+    chunk_frames: int = chunk_frames_option(
+        DEFAULT_CHUNK_FRAMES, "Frames per time chunk (memory: about 30 x N x vertices x 8 bytes)."),
+    threads: int = threads_option(
+        DEFAULT_THREADS, "CPU threads of torch in each worker process (more pay off only on an idle "
+        "many-core machine)."),
     device: str = device_option('Where to run the models: auto = cuda when a GPU is available (on a Dask cluster: on each worker).'),
-    task_frames: Optional[int] = typer.Option(
-        None, "--task-frames", metavar="N", min=1, show_default=False,
-        help="Frames per parallel task: consecutive chunks, of one shot or of several short ones, until the task "
-             f"has N frames. Default: about {TASK_VERTEX_FRAMES:,} vertex-frames (frames x vertices) per method."),
-    workers: Optional[int] = typer.Option(
-        None, "--workers", "-j", metavar="N", min=1, show_default=False,
-        help="Local worker processes, each scoring one of the tasks at a time. Default: on the CPU, the number "
-             "of CPUs this process may use, at most the number of tasks; on a GPU, 1. 1 runs in this process. "
-             "Ignored with --scheduler."),
+    task_frames: Optional[int] = task_frames_option(
+        "Frames per parallel task: consecutive chunks, of one shot or of several short ones, until the task "
+        f"has N frames. Default: about {TASK_VERTEX_FRAMES:,} vertex-frames (frames x vertices) per method."),
+    workers: Optional[int] = workers_option(
+        "tasks", "on the CPU, the number of CPUs this process may use, at most the number of tasks; on a GPU, 1"),
     scheduler: Optional[str] = scheduler_option("tasks", "the models, the canonical, residuals and truth stores"),
     allow_training_shots: bool = typer.Option(
         False, "--allow-training-shots",

@@ -10,7 +10,11 @@ from typing import List, Optional
 
 import typer
 
-from soma_cli.commands.options import joint_map_option, motion_up_option, retarget_option, bind_option, bvh_units_option, device_option, force_option, out_option, skeleton_tolerance_option
+from soma_cli.commands.options import (PREDICTED_CHUNK_HELP, bind_option, bvh_units_option, cameras_option,
+                                       chunk_frames_option, color_scale_option, device_option, force_option,
+                                       frames_option, joint_map_option, layer_option, model_option, motion_option,
+                                       motion_up_option, out_option, retarget_option, size_option,
+                                       skeleton_tolerance_option, threads_option, up_option)
 from soma_cli.pipeline.export import (DEFAULT_CHUNK_FRAMES, DEFAULT_COLOR_SCALE_MM, DEFAULT_THREADS,  # noqa: F401
                                       FORMATS, MARKER_FORMATS)
 from soma_cli.pipeline.prediction import DEFAULT_SIZE, LAYERS  # noqa: F401 - app.py completes FORMATS, LAYERS
@@ -31,10 +35,9 @@ def export(
              "every layer animated; with --rig skinned, with morph targets), usd (a USD stage, every layer a "
              "time-sampled mesh), png (images) or mp4 (a video per view); of a tracks store: trc (OpenSim, "
              "Pose2Sim), c3d (Vicon, Qualisys, OpenSim) or csv, one marker file."),
-    layers: Optional[List[str]] = typer.Option(
-        None, "--layer", "-l", metavar="LAYER", show_default=False,
-        help="skin, muscle, bone or muscles (the individual muscles, in one mesh as named parts, or one file "
-             "each with --split); repeat for several. Default: skin."),
+    layers: Optional[List[str]] = layer_option(
+        "skin, muscle, bone or muscles (the individual muscles, in one mesh as named parts, or one file "
+        "each with --split); repeat for several. Default: skin."),
     split: bool = typer.Option(
         False, "--split",
         help="With obj or ply and the muscles layer: one file per muscle and frame (muscles_NAME_F.obj) instead "
@@ -56,11 +59,10 @@ def export(
     error_scale: Optional[float] = typer.Option(
         None, "--error-scale", metavar="PX", show_default="2",
         help="With --videos: the reprojection error (pixels) drawn red; 0 is green, half of it yellow."),
-    up: Optional[str] = typer.Option(
-        None, "--up", metavar="x|y|z", show_default=False,
-        help="The up axis of the input's world. Tracks: turned onto TRC's Y (default: the store's up_axis, else "
-             "y); C3D and CSV keep the world axes and state it. Meshes: stated in the files' headers (default: "
-             "y, soma synth's world); with --retarget, the subject's up axis the motion is turned onto."),
+    up: Optional[str] = up_option(
+        "The up axis of the input's world. Tracks: turned onto TRC's Y (default: the store's up_axis, else "
+        "y); C3D and CSV keep the world axes and state it. Meshes: stated in the files' headers (default: "
+        "y, soma synth's world); with --retarget, the subject's up axis the motion is turned onto."),
     units: Optional[str] = typer.Option(
         None, "--units", metavar="m|cm|mm", show_default=False,
         help="For trc, c3d and csv: the units of the file. Default: m for trc and csv, mm for c3d."),
@@ -68,38 +70,30 @@ def export(
         False, "--colors",
         help="Colour vertices by their canonical displacement along the bind layer's outward normal: blue "
              "inward, near-white none, red outward (see --color-scale)."),
-    color_scale: float = typer.Option(
-        DEFAULT_COLOR_SCALE_MM, "--color-scale", metavar="MM", min=0.001,
-        help="Displacement (millimetres) drawn at full blue or red; smaller ones blend towards near-white."),
-    frames: Optional[str] = typer.Option(
-        None, "--frames", metavar="START:STOP[:STEP]", show_default=False,
-        help="Export only these frames (Python slice, frame numbers from 0; e.g. 0:100, ::10). Default: all."),
-    model_dir: Optional[Path] = typer.Option(
-        None, "--model", "-m", metavar="MODEL", show_default=False,
-        help="Predict from this model folder (soma train) and --motion instead of reading a predictions store."),
-    motion: Optional[Path] = typer.Option(
-        None, "--motion", metavar="MOTION.bvh", show_default=False,
-        help="With --model: the motion to deform the body with (on the bind skeleton, or any with --retarget)."),
+    color_scale: float = color_scale_option(DEFAULT_COLOR_SCALE_MM),
+    frames: Optional[str] = frames_option(
+        "Export only these frames (Python slice, frame numbers from 0; e.g. 0:100, ::10). Default: all."),
+    model_dir: Optional[Path] = model_option(
+        "Predict from this model folder (soma train) and --motion instead of reading a predictions store."),
+    motion: Optional[Path] = motion_option(
+        "With --model: the motion to deform the body with (on the bind skeleton, or any with --retarget)."),
     bvh_units: str = bvh_units_option('--motion'),
     bind: Optional[Path] = bind_option('The canonical store (for --colors and the muscles layer, and for --model). Default: the one the predictions or the model record.'),
     retarget: bool = retarget_option(),
     joint_map: Optional[Path] = joint_map_option(),
     motion_up: str = motion_up_option(),
     skeleton_tolerance: float = skeleton_tolerance_option("Without --retarget: largest difference (metres) allowed between a joint OFFSET of the motion and the bind skeleton's."),
-    cameras: Optional[Path] = typer.Option(
-        None, "--cameras", metavar="CAMERAS", show_default=False,
-        help="For png and mp4: render from these studio cameras (a cameras JSON or calibration file) instead "
-             "of a turntable; with --videos, the calibration to reproject the tracks with (default: the one "
-             "the detections store embeds)."),
+    cameras: Optional[Path] = cameras_option(
+        "For png and mp4: render from these studio cameras (a cameras JSON or calibration file) instead "
+        "of a turntable; with --videos, the calibration to reproject the tracks with (default: the one "
+        "the detections store embeds)."),
     views: Optional[List[str]] = typer.Option(
         None, "--camera", metavar="CAMERA", show_default=False,
         help="With --cameras, or --videos: only this camera (repeat for several). Default: every camera."),
-    size: str = typer.Option(DEFAULT_SIZE, "--size", metavar="WxH",
-                             help="For the turntable: the size in pixels of each layer's panel."),
-    chunk_frames: int = typer.Option(DEFAULT_CHUNK_FRAMES, "--chunk-frames", metavar="N", min=1,
-                                     help="Frames read (and predicted) at a time: the memory bound."),
-    threads: int = typer.Option(DEFAULT_THREADS, "--threads", metavar="N", min=1,
-                                help="CPU threads of torch (with --model)."),
+    size: str = size_option(
+        DEFAULT_SIZE, "For the turntable: the size in pixels of each layer's panel."),
+    chunk_frames: int = chunk_frames_option(DEFAULT_CHUNK_FRAMES, PREDICTED_CHUNK_HELP),
+    threads: int = threads_option(DEFAULT_THREADS, "CPU threads of torch (with --model)."),
     device: str = device_option('With --model: where to run; auto = cuda when a GPU is available.'),
     force: bool = force_option('Replace the output folder if it exists.'),
 ) -> None:

@@ -11,7 +11,10 @@ from typing import List, Optional
 
 import typer
 
-from soma_cli.commands.options import joint_map_option, bind_option, bvh_units_option, device_option, force_option, out_option, skeleton_tolerance_option
+from soma_cli.commands.options import (PREDICTED_CHUNK_HELP, bind_option, bvh_units_option, chunk_frames_option,
+                                       color_scale_option, device_option, force_option, frames_option,
+                                       joint_map_option, layer_option, motion_option, out_option, size_option,
+                                       skeleton_tolerance_option, threads_option)
 from soma_cli.pipeline.figure import (DEFAULT_CHUNK_FRAMES, DEFAULT_COLOR_SCALE_MM, DEFAULT_PANEL, DEFAULT_POSE,
                                       DEFAULT_THREADS, FIGURE_LAYERS)  # noqa: F401 - app.py completes FIGURE_LAYERS
 
@@ -20,9 +23,8 @@ def figure(
     model_dir: Optional[Path] = typer.Argument(
         None, metavar="MODEL", show_default=False,
         help="A model folder (soma train). Omitted: the last model manifest line on stdin."),
-    motions: List[Path] = typer.Option(
-        ..., "--motion", metavar="MOTION.bvh", show_default=False,
-        help="A motion to show (one column per motion, in the order given); repeat for several."),
+    motions: List[Path] = motion_option(
+        "A motion to show (one column per motion, in the order given); repeat for several.", required=True),
     out: Path = out_option('FIGURE.png', 'The PNG file to write (it must not exist, unless --force).', required=True),
     labels: Optional[List[str]] = typer.Option(
         None, "--label", metavar="TEXT", show_default=False,
@@ -33,14 +35,12 @@ def figure(
         None, "--frame", metavar="N|auto", show_default=False,
         help="The frame to show (numbers from 0), or auto: the frame of largest muscle-layer displacement. "
              "Give it once for every motion or once per --motion. Default: auto."),
-    frames: Optional[str] = typer.Option(
-        None, "--frames", metavar="START:STOP[:STEP]", show_default=False,
-        help="With auto: search only these frames (a Python slice of the frame numbers, e.g. 30: or ::2). "
-             "Default: all."),
-    layers: Optional[List[str]] = typer.Option(
-        None, "--layer", "-l", metavar="LAYER", show_default=False,
-        help="The rows: skin, muscle, bone or muscles (the individual muscles); repeat for several. Default: "
-             "skin and muscle."),
+    frames: Optional[str] = frames_option(
+        "With auto: search only these frames (a Python slice of the frame numbers, e.g. 30: or ::2). "
+        "Default: all."),
+    layers: Optional[List[str]] = layer_option(
+        "The rows: skin, muscle, bone or muscles (the individual muscles); repeat for several. Default: "
+        "skin and muscle."),
     views: Optional[List[str]] = typer.Option(
         None, "--view", metavar="VIEW", show_default=False,
         help="The viewpoint: front-quarter (45 degrees towards the body's left), front, left, back, "
@@ -50,10 +50,8 @@ def figure(
         DEFAULT_POSE, "--pose", metavar="posed|bind",
         help="posed: the layers as the motion poses them; bind: displaced in the bind pose (S_bind + D_musc + "
              "D_res, M_bind + D_musc), as the paper's figure draws them."),
-    color_scale: float = typer.Option(
-        DEFAULT_COLOR_SCALE_MM, "--color-scale", metavar="MM", min=0.001,
-        help="Displacement (millimetres) drawn at full blue or red; smaller ones blend towards near-white."),
-    size: str = typer.Option(DEFAULT_PANEL, "--size", metavar="WxH", help="The size in pixels of each panel."),
+    color_scale: float = color_scale_option(DEFAULT_COLOR_SCALE_MM),
+    size: str = size_option(DEFAULT_PANEL, "The size in pixels of each panel."),
     bvh_units: str = bvh_units_option('the motions'),
     bind: Optional[Path] = bind_option('The canonical store. Default: the one the model records.'),
     retarget: bool = typer.Option(
@@ -61,9 +59,8 @@ def figure(
         help="Map motions on another skeleton onto the subject's (as soma export --retarget; y up)."),
     joint_map: Optional[Path] = joint_map_option(),
     skeleton_tolerance: float = skeleton_tolerance_option("Without --retarget: largest difference (metres) allowed between a joint OFFSET of a motion and the bind skeleton's."),
-    chunk_frames: int = typer.Option(DEFAULT_CHUNK_FRAMES, "--chunk-frames", metavar="N", min=1,
-                                     help="Frames read (and predicted) at a time: the memory bound."),
-    threads: int = typer.Option(DEFAULT_THREADS, "--threads", metavar="N", min=1, help="CPU threads of torch."),
+    chunk_frames: int = chunk_frames_option(DEFAULT_CHUNK_FRAMES, PREDICTED_CHUNK_HELP),
+    threads: int = threads_option(DEFAULT_THREADS, "CPU threads of torch."),
     device: str = device_option('Where to run; auto = cuda when a GPU is available.'),
     force: bool = force_option('Replace the output file if it exists.'),
 ) -> None:

@@ -7,14 +7,13 @@ from typing import Optional
 
 import typer
 
-from soma_cli.commands.options import (force_option, out_option, resume_option, scheduler_option, task_frames_option,
-                                       workers_option)
+from soma_cli.commands.options import (chunk_frames_option, force_option, max_gap_option, out_option, resume_option,
+                                       scheduler_option, task_frames_option, workers_option)
 from soma_cli.pipeline.filter import (
     DEFAULT_CHUNK_FRAMES,
     DEFAULT_MEDIAN_WINDOW,
     DEFAULT_NEIGHBOURS,
     DEFAULT_OUTLIER_THRESHOLD_M,
-    PAPER_MAX_GAP,
     TASK_LANDMARK_FRAMES,
 )
 
@@ -34,11 +33,10 @@ def filter(  # noqa: A001 - the subcommand's name
         help="tau_out, metres: a marker whose frame-to-frame motion differs from its neighbours' median motion "
              "by more is removed from that frame."),
     gap_fill: bool = typer.Option(True, "--gap-fill/--no-gap-fill", help="Fill short gaps by 3D linear interpolation."),
-    max_gap: int = typer.Option(PAPER_MAX_GAP, "--max-gap", metavar="FRAMES", help="Longest gap filled (the paper's tau_max)."),
+    max_gap: int = max_gap_option("Longest gap filled (the paper's tau_max)."),
     median: bool = typer.Option(True, "--median/--no-median", help="Run the temporal median filter."),
     window: int = typer.Option(DEFAULT_MEDIAN_WINDOW, "--window", metavar="FRAMES", help="Median window, an odd number of frames."),
-    chunk_frames: int = typer.Option(DEFAULT_CHUNK_FRAMES, "--chunk-frames", metavar="N",
-                                     help="Frames per time chunk (memory, and the output's zarr chunk)."),
+    chunk_frames: int = chunk_frames_option(DEFAULT_CHUNK_FRAMES),
     task_frames: Optional[int] = task_frames_option(landmark_frames=TASK_LANDMARK_FRAMES),
     workers: Optional[int] = workers_option("tasks"),
     scheduler: Optional[str] = scheduler_option("tasks", "the input store and the output folder"),

@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from soma_cli.commands.options import force_option, out_option
+from soma_cli.commands.options import force_option, out_option, up_option
 
 
 def import_markers(
@@ -21,11 +21,10 @@ def import_markers(
         None, "--landmarks", metavar="L", min=1, show_default=False,
         help="Landmarks in the store (a canonical store's L, for soma residuals). Default: the largest landmark "
              "index + 1."),
-    up: Optional[str] = typer.Option(
-        None, "--up", metavar="x|y|z", show_default=False,
-        help="The up axis of the tracks' world. TRC is Y-up: its Y becomes this axis (z: Pose2Sim's world, "
-             "world (x, y, z) = TRC (Z, X, Y)). C3D keeps its axes; this only records the up axis. Default: y "
-             "for TRC; for C3D the one its POINT:Y_SCREEN names, else z."),
+    up: Optional[str] = up_option(
+        "The up axis of the tracks' world. TRC is Y-up: its Y becomes this axis (z: Pose2Sim's world, "
+        "world (x, y, z) = TRC (Z, X, Y)). C3D keeps its axes; this only records the up axis. Default: y "
+        "for TRC; for C3D the one its POINT:Y_SCREEN names, else z."),
     force: bool = force_option('Replace the output if it exists.'),
 ) -> None:
     """Read a TRC or C3D marker file into a tracks store.

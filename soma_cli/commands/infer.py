@@ -10,7 +10,9 @@ from typing import Optional
 
 import typer
 
-from soma_cli.commands.options import joint_map_option, motion_up_option, retarget_option, bind_option, bvh_units_option, device_option, force_option, out_option, skeleton_tolerance_option
+from soma_cli.commands.options import (bind_option, bvh_units_option, device_option, force_option, joint_map_option,
+                                       motion_option, motion_up_option, out_option, retarget_option,
+                                       skeleton_tolerance_option, threads_option)
 from soma_cli.pipeline.infer import DEFAULT_BATCH, DEFAULT_THREADS
 
 
@@ -18,9 +20,9 @@ def infer(
     model_dir: Optional[Path] = typer.Argument(
         None, metavar="MODEL", show_default=False,
         help="A model folder (soma train). Omitted: the last model manifest line on stdin."),
-    motion: Path = typer.Option(..., "--motion", metavar="MOTION.bvh", show_default=False,
-                                help="The motion to deform the body with, on the bind skeleton (or any with "
-                                     "--retarget)."),
+    motion: Path = motion_option(
+        "The motion to deform the body with, on the bind skeleton (or any with "
+        "--retarget).", required=True),
     bvh_units: str = bvh_units_option('the motion BVH'),
     bind: Optional[Path] = bind_option('The canonical store the model was trained on. Default: the one soma train recorded in the model.'),
     out: Optional[Path] = out_option('OUT.zarr', "The predictions store to write. Default: the motion's name with .predictions.zarr beside it."),
@@ -37,10 +39,9 @@ def infer(
         DEFAULT_BATCH, "--batch-size", metavar="N", min=1,
         help="Frames per batch (memory: about 10 x N x vertices x 12 bytes; a batch is computed while the one "
              "before is written)."),
-    threads: int = typer.Option(
-        DEFAULT_THREADS, "--threads", metavar="N", min=1,
-        help="CPU threads of torch (more pay off only on an idle many-core machine); one more thread writes the "
-             "store."),
+    threads: int = threads_option(
+        DEFAULT_THREADS, "CPU threads of torch (more pay off only on an idle many-core machine); one more thread writes the "
+        "store."),
     device: str = device_option('Where to run: auto = cuda when a GPU is available.'),
     force: bool = force_option('Replace the output if it exists.'),
 ) -> None:

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from soma_cli.commands.options import force_option
+from soma_cli.commands.options import force_option, json_option
 
 
 
@@ -18,7 +18,7 @@ def info(
                    "marker file, a mesh, a USD stage, an image or video, a manifest line). Omitted: the last manifest line on "
                    "stdin.",
         show_default=False),
-    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout instead of text."),
+    as_json: bool = json_option("Print one JSON object on stdout instead of text."),
     positions: Optional[Path] = typer.Option(
         None, "--positions", metavar="OUT.csv",
         help="BVH only: write the world position of every joint and End Site (named PARENT_End) in every frame to OUT.csv (one row per frame, "

@@ -12,13 +12,14 @@ import typer
 from soma_cli.runtime.parallel import DEFAULT_WORKERS_RULE, SCHEDULER_ENV
 
 
-def workers_option(tasks: str = "tasks"):
-    """`--workers N` / `-j N`: local worker processes (None: DEFAULT_WORKERS_RULE)."""
+def workers_option(tasks: str = "tasks", default: str | None = None, scheduler: bool = True):
+    """`--workers N` / `-j N`: local worker processes (None: DEFAULT_WORKERS_RULE, or as `default` says)."""
+    default = default or DEFAULT_WORKERS_RULE.replace('tasks', tasks)
     return typer.Option(
         None, "--workers", "-j", metavar="N", min=1, show_default=False,
-        help=f"Local worker processes, each working on one of the {tasks} at a time. Default: "
-             f"{DEFAULT_WORKERS_RULE.replace('tasks', tasks)}. 1 runs in this process, OpenCV on one thread "
-             "(N workers: N cores). Ignored with --scheduler.")
+        help=f"Local worker processes, each working on one of the {tasks} at a time. Default: {default}. 1 runs "
+             "in this process, OpenCV on one thread (N workers: N cores)." + (" Ignored with --scheduler."
+                                                                                if scheduler else ""))
 
 
 def scheduler_option(tasks: str = "tasks", paths: str = "the inputs"):
@@ -102,7 +103,11 @@ def threads_option(default: int = 1, help: str = "CPU threads of torch."):
     return typer.Option(default, "--threads", metavar="N", min=1, help=help)
 
 
-def chunk_frames_option(default: int, help: str):
+PREDICTED_CHUNK_HELP = "Frames read (and predicted) at a time: the memory bound."
+"""--chunk-frames of the commands that run a model over a motion (export, figure)."""
+
+
+def chunk_frames_option(default: int, help: str = "Frames per time chunk (memory, and the output's zarr chunk)."):
     """`--chunk-frames N`: frames held in memory at a time (and the output's zarr chunk where it writes one)."""
     return typer.Option(default, "--chunk-frames", metavar="N", min=1, help=help)
 
@@ -127,6 +132,98 @@ def resume_option(help: str = "Continue an unfinished run with the same inputs a
 def inverted_option(help: str = "The markers are printed white on black."):
     """`--inverted`: white markers on black."""
     return typer.Option(False, "--inverted", help=help)
+
+
+def motion_option(help: str, required: bool = False):
+    """`--motion MOTION.bvh`: a skeletal motion (`help` says on which skeleton and what for)."""
+    return typer.Option(... if required else None, "--motion", metavar="MOTION.bvh", show_default=False, help=help)
+
+
+def suit_option(help: str, required: bool = False):
+    """`--suit SUIT.json`: the suit's markers (soma-suit JSON)."""
+    return typer.Option(... if required else None, "--suit", metavar="SUIT.json", show_default=False, help=help)
+
+
+def cameras_option(help: str):
+    """`--cameras FILE`: a calibration in any format soma reads (`help` says what it replaces)."""
+    return typer.Option(None, "--cameras", metavar="FILE", show_default=False, help=help)
+
+
+def up_option(help: str, default: str | None = None, metavar: str = "x|y|z"):
+    """`--up AXIS`: the up axis of a world."""
+    return typer.Option(default, "--up", metavar=metavar, show_default=default is not None, help=help)
+
+
+def color_scale_option(default: float | None, help: str = "Displacement (millimetres) drawn at full blue or red; "
+                                                         "smaller ones blend towards near-white."):
+    """`--color-scale MM`: the displacement drawn at full colour (None: chosen from the data, `help` says how)."""
+    return typer.Option(default, "--color-scale", metavar="MM", min=0.001, show_default=default is not None,
+                        help=help)
+
+
+def snap_px_option(help: str):
+    """`--snap-px PX`: how far off the UV triangles an atlas corner may lie (anatomy.atlas.DEFAULT_SNAP_PX)."""
+    from soma_cli.anatomy.atlas import DEFAULT_SNAP_PX
+
+    return typer.Option(DEFAULT_SNAP_PX, "--snap-px", metavar="PX", min=0.0, help=help)
+
+
+def host_option(default: str | None, help: str):
+    """`--host ADDRESS`: where a local web server listens."""
+    return typer.Option(default, "--host", metavar="ADDRESS", show_default=default is not None, help=help)
+
+
+def port_option(default: int | None, help: str):
+    """`--port PORT`: the TCP port of a local web server (0: a free one)."""
+    return typer.Option(default, "--port", metavar="PORT", min=0, max=65535, show_default=default is not None,
+                        help=help)
+
+
+def dictionary_option(default: str | None, help: str, metavar: str = "NAME"):
+    """`--dictionary NAME`: an ArUco dictionary (an OpenCV predefined name, or where `metavar` says, a file)."""
+    return typer.Option(default, "--dictionary", metavar=metavar, show_default=default is not None, help=help)
+
+
+def fps_option(help: str):
+    """`--fps HZ`: a frame rate where the inputs do not give one (`help` says the default)."""
+    return typer.Option(None, "--fps", metavar="HZ", show_default=False, help=help)
+
+
+def max_gap_option(help: str):
+    """`--max-gap FRAMES`: the longest dropout filled by interpolation (the paper's tau_max)."""
+    from soma_cli.capture.gaps import PAPER_MAX_GAP
+
+    return typer.Option(PAPER_MAX_GAP, "--max-gap", metavar="FRAMES", min=0, help=help)
+
+
+def model_option(help: str):
+    """`-m/--model MODEL`: a model folder (soma train)."""
+    return typer.Option(None, "--model", "-m", metavar="MODEL", show_default=False, help=help)
+
+
+def layer_option(help: str):
+    """`-l/--layer LAYER`, repeatable: skin, muscle, bone or muscles."""
+    return typer.Option(None, "--layer", "-l", metavar="LAYER", show_default=False, help=help)
+
+
+def frames_option(help: str):
+    """`--frames START:STOP[:STEP]`: a Python slice of the frame numbers."""
+    return typer.Option(None, "--frames", metavar="START:STOP[:STEP]", show_default=False, help=help)
+
+
+def size_option(default: str, help: str):
+    """`--size WxH`: a picture's size in pixels."""
+    return typer.Option(default, "--size", metavar="WxH", help=help)
+
+
+def seed_option(default: int, help: str):
+    """`--seed N`: the seed of a command's random choices."""
+    return typer.Option(default, "--seed", metavar="N", help=help)
+
+
+def json_option(help: str):
+    """`--json`: one JSON object on stdout instead of text."""
+    return typer.Option(False, "--json", help=help)
 
 
 RENAMED_OPTIONS: dict[tuple[str, str], str] = {

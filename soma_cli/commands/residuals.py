@@ -10,8 +10,9 @@ from typing import Optional
 
 import typer
 
-from soma_cli.commands.options import (bind_option, bvh_units_option, force_option, out_option, resume_option,
-                                       scheduler_option, skeleton_tolerance_option, task_frames_option, workers_option)
+from soma_cli.commands.options import (bind_option, bvh_units_option, chunk_frames_option, force_option,
+                                       motion_option, out_option, resume_option, scheduler_option,
+                                       skeleton_tolerance_option, task_frames_option, workers_option)
 from soma_cli.pipeline.residuals import DEFAULT_CHUNK_FRAMES, TASK_LANDMARK_FRAMES
 
 
@@ -21,8 +22,8 @@ def residuals(
         help="The shot's tracks store (soma triangulate / soma filter). Omitted: the last tracks manifest line on "
              "stdin."),
     bind: Optional[Path] = bind_option('The canonical store of the subject (soma bind). Omitted: the last canonical manifest line on stdin.'),
-    motion: Path = typer.Option(..., "--motion", metavar="SHOT.bvh", show_default=False,
-                                help="The shot's skeletal motion, on the bind skeleton."),
+    motion: Path = motion_option(
+        "The shot's skeletal motion, on the bind skeleton.", required=True),
     bvh_units: str = bvh_units_option('the motion BVH'),
     offset: int = typer.Option(
         0, "--offset", metavar="N",
@@ -32,8 +33,7 @@ def residuals(
         None, "--shot", metavar="NAME", show_default=False,
         help="The shot's name in the store. Default: the tracks store's 'shot' attribute, else its file name up to "
              "the first dot."),
-    chunk_frames: int = typer.Option(DEFAULT_CHUNK_FRAMES, "--chunk-frames", metavar="N", min=1,
-                                     help="Frames per time chunk (memory, and the output's zarr chunk)."),
+    chunk_frames: int = chunk_frames_option(DEFAULT_CHUNK_FRAMES),
     task_frames: Optional[int] = task_frames_option(landmark_frames=TASK_LANDMARK_FRAMES),
     workers: Optional[int] = workers_option("tasks"),
     scheduler: Optional[str] = scheduler_option("tasks", "the tracks store, the motion and the output folder"),

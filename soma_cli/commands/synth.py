@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from soma_cli.commands.options import force_option, out_option
+from soma_cli.commands.options import force_option, out_option, seed_option, workers_option
 from soma_cli.pipeline.synth import DEFAULT_CALIBRATION_FRAMES, DEFAULT_PRESET, DEFAULT_SEED
 
 
@@ -24,9 +24,10 @@ def synth(
                                     "markers of 8.5 mm, the back of the head included, 120 cameras of 2448x2048 "
                                     "at 25 Hz, the 20 shots; detections from the detection model, no videos "
                                     "unless --shots a few without --no-render; studio is its former name)."),
-    seed: int = typer.Option(DEFAULT_SEED, "--seed", help="Seed of every random choice: the same seed gives the same subject."),
-    workers: Optional[int] = typer.Option(None, "--workers", "-j", min=1,
-                                          help="Rendering processes (default: the CPUs this process may use)."),
+    seed: int = seed_option(
+        DEFAULT_SEED, "Seed of every random choice: the same seed gives the same subject."),
+    workers: Optional[int] = workers_option("rendering tasks (a shot's truth, one camera's video)",
+                                               "the number of CPUs this process may use", scheduler=False),
     no_render: bool = typer.Option(False, "--no-render", help="Write everything but the videos."),
     preview: bool = typer.Option(False, "--preview", help="Also write preview.png, a contact sheet of every camera."),
     vertices: Optional[int] = typer.Option(

@@ -10,7 +10,8 @@ from typing import List, Optional
 
 import typer
 
-from soma_cli.commands.options import bind_option, device_option, force_option, out_option
+from soma_cli.commands.options import (bind_option, device_option, force_option, out_option, resume_option,
+                                       seed_option, threads_option)
 from soma_cli.model.basis import REACH_M
 from soma_cli.model.schedule import DEFAULT_LR as PLATEAU_LR
 from soma_cli.model.schedule import MAGNITUDE_SKIN, PAPER_LR, PRIOR_FRAMES
@@ -92,19 +93,18 @@ def train(
              "(the output basis's anchors)."),
     clip: float = typer.Option(CLIP, "--clip", metavar="NORM", min=0.0,
                                help="Global gradient-norm clip (the paper's 1.0; 0 = none)."),
-    seed: int = typer.Option(0, "--seed", metavar="N", help="Seed of the initial weights, shuffling and dropout."),
+    seed: int = seed_option(0, "Seed of the initial weights, shuffling and dropout."),
     device: str = device_option('Where to train: auto = cuda when a GPU is available, else cpu.'),
     validation: Optional[List[Path]] = typer.Option(
         None, "--validation", metavar="RESIDUALS", show_default=False,
         help="A held-out residuals store, evaluated after every epoch (repeatable)."),
-    threads: int = typer.Option(
-        DEFAULT_THREADS, "--threads", metavar="N", min=1,
-        help="CPU threads of torch. On a busy machine more threads are slower (OpenMP threads spin waiting for "
-             "each other); raise it on an idle many-core machine."),
+    threads: int = threads_option(
+        DEFAULT_THREADS, "CPU threads of torch. On a busy machine more threads are slower (OpenMP threads spin waiting for "
+        "each other); raise it on an idle many-core machine."),
     force: bool = force_option('Replace an existing model folder (its model and checkpoints).'),
-    resume: bool = typer.Option(False, "--resume",
-                                help="Continue from the newest checkpoint in MODEL_DIR/checkpoints (same data and "
-                                     "options; --epochs may be raised)."),
+    resume: bool = resume_option(
+        "Continue from the newest checkpoint in MODEL_DIR/checkpoints (same data and "
+        "options; --epochs may be raised)."),
 ) -> None:
     """Train SOMA's two pose-conditioned displacement networks (muscle layer D_musc, skin residual D_res) on
     canonical marker residuals, with the paper's biomechanical priors (section 4.2).

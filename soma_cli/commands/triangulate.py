@@ -7,8 +7,8 @@ from typing import Optional
 
 import typer
 
-from soma_cli.commands.options import (chunk_frames_option, force_option, out_option, resume_option, scheduler_option,
-                                       task_frames_option, workers_option)
+from soma_cli.commands.options import (cameras_option, chunk_frames_option, force_option, out_option, resume_option,
+                                       scheduler_option, task_frames_option, workers_option)
 from soma_cli.pipeline.triangulate import (
     DEFAULT_CHUNK_FRAMES,
     DEFAULT_GATE_PX,
@@ -24,10 +24,9 @@ def triangulate(
     out: Optional[Path] = out_option(None, "Output tracks store. Default: the input's name with .tracks.zarr (shot.detections.zarr -> shot.tracks.zarr)."),
     force: bool = force_option('Replace the output if it exists.'),
     resume: bool = resume_option(),
-    cameras: Optional[Path] = typer.Option(
-        None, "--cameras", metavar="FILE",
-        help="Triangulate with this calibration (any format soma reads; cameras matched by name) instead of "
-             "the one embedded in the detections store.", show_default=False),
+    cameras: Optional[Path] = cameras_option(
+        "Triangulate with this calibration (any format soma reads; cameras matched by name) instead of "
+        "the one embedded in the detections store."),
     canonical: Optional[Path] = typer.Option(
         None, "--canonical", metavar="STORE",
         help="A canonical store (from soma bind) whose bound landmarks tell apart the copies of marker ids "

@@ -11,7 +11,8 @@ from typing import Optional
 
 import typer
 
-from soma_cli.commands.options import bind_option, bvh_units_option, device_option, skeleton_tolerance_option
+from soma_cli.commands.options import (bind_option, bvh_units_option, color_scale_option, device_option, host_option,
+                                       motion_option, port_option, skeleton_tolerance_option, up_option)
 from soma_cli.pipeline.view import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_UP
 
 
@@ -20,29 +21,25 @@ def view(
         None, metavar="MODEL|PREDICTIONS", show_default=False,
         help="A predictions store (soma infer), or a model folder (soma train) with --motion. Omitted: the last "
              "predictions or model manifest line on stdin."),
-    motion: Optional[Path] = typer.Option(
-        None, "--motion", metavar="MOTION.bvh", show_default=False,
-        help="With a MODEL: the motion to run it on (as soma infer --motion; on the bind skeleton)."),
+    motion: Optional[Path] = motion_option(
+        "With a MODEL: the motion to run it on (as soma infer --motion; on the bind skeleton)."),
     bvh_units: str = bvh_units_option('--motion'),
     bind: Optional[Path] = bind_option("The canonical store (bind-pose layers for the colours' normals, landmarks, muscles). Default: the one the predictions store (or the model) records."),
     residuals: Optional[Path] = typer.Option(
         None, "--residuals", metavar="RESIDUALS.zarr", show_default=False,
         help="A residuals store (soma residuals) of the same motion: its observed landmarks are drawn beside the "
              "predicted ones, with a segment between them, frames matched by its motion_offset and frame rates."),
-    host: str = typer.Option(
-        DEFAULT_HOST, "--host", metavar="ADDRESS",
-        help="The address to listen on. The default, 127.0.0.1, serves this machine only; any other address "
-             "lets every machine that can reach this one see the data (a warning is printed)."),
-    port: int = typer.Option(
-        DEFAULT_PORT, "--port", metavar="PORT", min=0, max=65535,
-        help="The TCP port; 0 (the default) picks a free one. A PORT that is taken is an error. The URL is "
-             "printed in the manifest line and on stderr."),
-    scale_mm: Optional[float] = typer.Option(
-        None, "--color-scale", metavar="MM", min=0.001, show_default=False,
-        help="The colour scale: +-MM is full red / blue. Default: the 99th percentile of the displacement over "
-             "12 frames spread over the motion (it can be changed in the page)."),
-    up: str = typer.Option(DEFAULT_UP, "--up", metavar="AXIS",
-                           help="The world's up axis: +x, -x, +y, -y, +z or -z (soma synth and most BVH: +y)."),
+    host: str = host_option(
+        DEFAULT_HOST, "The address to listen on. The default, 127.0.0.1, serves this machine only; any other address "
+        "lets every machine that can reach this one see the data (a warning is printed)."),
+    port: int = port_option(
+        DEFAULT_PORT, "The TCP port; 0 (the default) picks a free one. A PORT that is taken is an error. The URL is "
+        "printed in the manifest line and on stderr."),
+    scale_mm: Optional[float] = color_scale_option(
+        None, "The colour scale: +-MM is full red / blue. Default: the 99th percentile of the displacement over "
+        "12 frames spread over the motion (it can be changed in the page)."),
+    up: str = up_option(
+        "The world's up axis: +x, -x, +y, -y, +z or -z (soma synth and most BVH: +y).", default=DEFAULT_UP, metavar="AXIS"),
     skeleton_tolerance: float = skeleton_tolerance_option("With --motion: largest difference (metres) allowed between a joint OFFSET of the motion and the bind skeleton's."),
     device: str = device_option('With a MODEL: where to run it; auto = cuda when a GPU is available.'),
 ) -> None:

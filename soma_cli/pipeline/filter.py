@@ -19,6 +19,7 @@ from soma_cli.capture.gaps import PAPER_MAX_GAP
 from soma_cli.capture.tracks import DEFAULT_MEDIAN_WINDOW, DEFAULT_NEIGHBOURS, DEFAULT_OUTLIER_THRESHOLD_M
 from soma_cli.errors import InputError
 from soma_cli.runtime import log
+from soma_cli.runtime.parallel import OutputTask
 
 DEFAULT_CHUNK_FRAMES = 256
 TASK_LANDMARK_FRAMES = 1 << 16
@@ -135,18 +136,11 @@ FILTER_COUNTS = ("removed_points", "removed_marker_frames", "filled_points", "me
 
 
 @dataclass(frozen=True)
-class FilterTask:
-    """Refine frames [start, stop) of the tracks store at `source` into the store being written at `output`
-    (its partial path; by the run `token`), chunk by chunk (`chunk_frames`, the output's chunk length; start
-    is a multiple), each read with `halo` (frames before, after: `refine_tracks_halo` of `settings`) of
-    context."""
+class FilterTask(OutputTask):
+    """Refine frames [start, stop) of the tracks store at `source` into the store being written (OutputTask),
+    chunk by chunk (the output's chunks), each read with `halo` (frames before, after: `refine_tracks_halo` of
+    `settings`) of context."""
 
-    source: str
-    output: str
-    token: str
-    start: int
-    stop: int
-    chunk_frames: int
     settings: object
     halo: tuple
     marker_of_landmark: object

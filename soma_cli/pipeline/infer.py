@@ -278,12 +278,19 @@ def require_finite(outputs: dict, first_frame: int, source, names=None) -> None:
 def recorded_canonical(config, model_dir: Path) -> Path:
     """The canonical store the model records: `config` a ModelConfig or its parsed JSON (`model_record`)."""
     training = config.get("training") if isinstance(config, dict) else config.training
-    recorded = training.get("canonical") if isinstance(training, dict) else None
+    return canonical_on_record(training.get("canonical") if isinstance(training, dict) else None, model_dir,
+                               "the model", "it was trained on")
+
+
+def canonical_on_record(recorded, owner: Path, what: str, how: str) -> Path:
+    """The canonical store `recorded` (a path string, or anything else when none is recorded) by `owner` (`what`
+    it is; the store is the one `how` it came from), which must still exist: else the InputError asking for
+    --bind."""
     if not isinstance(recorded, str) or not recorded:
-        raise InputError(f"{model_dir}: the model records no canonical store; pass --bind CANONICAL.zarr")
+        raise InputError(f"{owner}: {what} records no canonical store; pass --bind CANONICAL.zarr")
     path = Path(recorded)
     if not path.exists():
-        raise InputError(f"{model_dir}: the canonical store it was trained on, {path}, is gone; pass --bind "
+        raise InputError(f"{owner}: the canonical store {how}, {path}, is gone; pass --bind "
                          "CANONICAL.zarr (the same template, elsewhere)")
     return path
 

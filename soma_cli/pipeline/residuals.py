@@ -24,6 +24,7 @@ from soma_cli.errors import InputError
 from soma_cli.pipeline.motion import (DEFAULT_BVH_UNITS, DEFAULT_SKELETON_TOLERANCE_M, check_motion_on_bind_skeleton,
                                      metres_per_unit)
 from soma_cli.runtime import log
+from soma_cli.runtime.parallel import OutputTask
 
 TASK_LANDMARK_FRAMES = 1 << 17
 """Default work of one parallel task: landmark-frames (frames x landmarks), in whole chunks: a fraction of a
@@ -179,19 +180,13 @@ class BindPose:
 
 
 @dataclass(frozen=True)
-class ResidualTask:
-    """Residual frames [start, stop), chunk by chunk (`chunk_frames`, the output's chunk length; start is a
-    multiple), from track frames track_start + start.. of the tracks store at `source`, into the store being
-    written at `output` (its partial path; by the run `token`). The task reads the BVH frames first.. that its
-    positions (motion frame positions of its residual frames, `align_frames`) reach: `motion_frames` of the
-    file behind `motion`, in file units (`units_m` metres each); `skeleton` is in metres."""
+class ResidualTask(OutputTask):
+    """Residual frames [start, stop), chunk by chunk (the output's chunks), from track frames track_start +
+    start.. of the tracks store at `source`, into the store being written (OutputTask). The task reads the BVH
+    frames first.. that its positions (motion frame positions of its residual frames, `align_frames`) reach:
+    `motion_frames` of the file behind `motion`, in file units (`units_m` metres each); `skeleton` is in
+    metres."""
 
-    source: str
-    output: str
-    token: str
-    start: int
-    stop: int
-    chunk_frames: int
     track_start: int
     skeleton: object
     frame_time: float

@@ -120,14 +120,10 @@ def _check_address(host: str) -> None:
 
 
 def _recorded_canonical(predictions) -> Path:
-    recorded = predictions.attrs.get("canonical")
-    if not isinstance(recorded, str) or not recorded:
-        raise InputError(f"{predictions.path}: the store records no canonical store; pass --bind CANONICAL.zarr")
-    path = Path(recorded)
-    if not path.exists():
-        raise InputError(f"{predictions.path}: its canonical store {path} is gone; pass --bind CANONICAL.zarr (the "
-                         "same template, elsewhere)")
-    return path
+    from soma_cli.pipeline.infer import canonical_on_record
+
+    return canonical_on_record(predictions.attrs.get("canonical"), predictions.path, "the store",
+                               "its predictions were made with")
 
 
 def _run_model(model_dir: Path, motion: Path, bvh_units: str, bind: Optional[Path], skeleton_tolerance: float,

@@ -40,6 +40,7 @@ import os
 import signal
 import sys
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 
 from soma_cli.errors import InputError
 from soma_cli.runtime.cpus import usable_cpus
@@ -90,6 +91,20 @@ def open_output(store_path) -> str:
 
 def close_output(store_path) -> None:
     os.unlink(os.path.join(store_path, _RUN_FILE))
+
+
+@dataclass(frozen=True)
+class OutputTask:
+    """What every task that writes its own chunks carries: frames [start, stop) of the input at `source`,
+    written `chunk_frames` at a time (start is a multiple) into the partial store at `output` by the run
+    `token` (open_output). A stage's task adds its own fields."""
+
+    source: str
+    output: str
+    token: str
+    start: int
+    stop: int
+    chunk_frames: int
 
 
 def output_array(store_path: str, name: str, token: str):
