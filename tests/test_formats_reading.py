@@ -120,6 +120,25 @@ def test_a_non_finite_number_is_refused_where_the_format_says_so(tmp_path):
     assert _message(_annotation, path) == f"{path}: NaN is not a number soma accepts (all numbers must be finite)"
 
 
+def test_a_refused_write_is_worded_alike_for_text_files_and_the_model(tmp_path):
+    """errors.write_error: formats.textfile's atomic writes and the model's files say what to do alike."""
+    import errno
+
+    from soma_cli.errors import write_error
+    from soma_cli.formats.textfile import write_text_atomic
+    from soma_cli.model.checkpoint import _write_atomic
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    path = blocker / "out.json"  # its folder is a file: ENOTDIR, whoever the user is
+    expected = f"{path}: cannot write: Not a directory; choose an output where this user may write"
+    assert _message(lambda p: write_text_atomic(p, "{}"), path) == expected
+    assert _message(lambda p: _write_atomic(p, b"{}"), path) == expected
+    assert list(tmp_path.iterdir()) == [blocker] and blocker.read_text() == "x"
+    full = str(write_error("m/config.json", OSError(errno.ENOSPC, "No space left on device")))
+    assert full == "m/config.json: cannot write: No space left on device; free space or choose another output"
+
+
 def test_the_atlas_image_has_one_reader_for_bind_and_annotate(tmp_path):
     """One reader (formats.suit.read_atlas_image): bind's search of the atlas and annotate's page get the same
     image and the same messages."""
@@ -180,10 +199,18 @@ def test_detections_rows_in_blocks_write_the_store_written_at_once(tmp_path):
                 mine = (rows["camera"] == camera) & (rows["frame"] >= first) & (rows["frame"] < first + 16)
                 blocks.append(**{name: value[mine] for name, value in rows.items()})
         assert blocks.finish(decoded) == 2000
-    once, in_blocks = open_store(tmp_path / "once.zarr", "detections"), open_store(tmp_path / "blocks.zarr", "detections")
     order = row_order(rows["camera"], rows["frame"], rows["filled"], rows["marker_id"], rows["corners"])
-    for name in ("camera", "frame", "marker", "marker_id", "corners", "quality", "filled", "offsets", "decoded"):
-        assert np.array_equal(once.read(name), in_blocks.read(name)), name
+    with create_store(tmp_path / "spilled.zarr", "detections", attrs=attrs) as writer:
+        # rows in row order already (a sorted spill read back): blocks of any size, ending inside a frame
+        spilled = DetectionRows(writer, C, T)
+        for first in range(0, 2000, 333):
+            part = order[first:first + 333]
+            spilled.append(**{name: value[part] for name, value in rows.items()}, ordered=True)
+        assert spilled.finish(decoded) == 2000
+    once, in_blocks = open_store(tmp_path / "once.zarr", "detections"), open_store(tmp_path / "blocks.zarr", "detections")
+    for other in (in_blocks, open_store(tmp_path / "spilled.zarr", "detections")):
+        for name in ("camera", "frame", "marker", "marker_id", "corners", "quality", "filled", "offsets", "decoded"):
+            assert np.array_equal(once.read(name), other.read(name)), name
     assert once["camera"].dtype == np.int16 and once["corners"].dtype == np.float32
     assert in_blocks["frame"].chunks == (256,) and once["frame"].chunks == (2000,)
     assert np.array_equal(once.read("frame"), rows["frame"][order])

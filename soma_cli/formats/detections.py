@@ -35,15 +35,18 @@ class DetectionRows:
         self.counts = np.zeros((int(n_cameras), self.n_frames), dtype=np.int64)
         self.rows = 0
 
-    def append(self, camera, frame, marker, marker_id, corners, quality, filled=None) -> None:
+    def append(self, camera, frame, marker, marker_id, corners, quality, filled=None, *, ordered: bool = False
+               ) -> None:
         """One block of rows: camera, frame, marker, marker_id, filled (D,); corners (D, 4, 2); quality (D, 4)
         (filled None: no row is gap-filled). Sorted here before the columns' dtypes are applied, so the
-        order is that of the values given."""
+        order is that of the values given; ordered: the rows are in that order already (a sorted spill read
+        back), which saves the sort, and the block may then end inside a frame."""
         from soma_cli.capture.detection import row_order
 
         camera, frame = np.asarray(camera), np.asarray(frame)
         filled = np.zeros(frame.size, dtype=bool) if filled is None else np.asarray(filled)
-        order = row_order(camera, frame, filled, np.asarray(marker_id), np.asarray(corners))
+        order = slice(None) if ordered else row_order(camera, frame, filled, np.asarray(marker_id),
+                                                      np.asarray(corners))
         values = {"camera": camera, "frame": frame, "marker": marker, "marker_id": marker_id, "corners": corners,
                   "quality": quality, "filled": filled}
         for name, array in self.columns.items():

@@ -586,7 +586,7 @@ class _DetectionRows:
         folder.mkdir(parents=True, exist_ok=True)
         self.folder = folder
         self.files = [open(folder / f"{c:04d}.rows", "wb") for c in range(n_cameras)]
-        self.counts = np.zeros((n_cameras, n_frames), dtype=np.int32)
+        self.n_frames = n_frames
 
     def add(self, start: int, camera, frame, marker, ids, corners, quality) -> None:
         """Rows of frames start.. (frame relative to start), any order."""
@@ -602,33 +602,27 @@ class _DetectionRows:
         for c, f in enumerate(self.files):
             if bounds[c + 1] > bounds[c]:
                 rows[bounds[c]:bounds[c + 1]].tofile(f)
-        np.add.at(self.counts, (camera, rows["frame"]), 1)
 
-    def write_columns(self, writer, chunk_rows: int = 65536) -> int:
-        """Append every camera's rows to the store's columns; write offsets. -> number of detections."""
+    def write_columns(self, writer) -> int:
+        """Append every camera's rows to the store's columns (formats.detections); write offsets. -> number of
+        detections."""
+        from soma_cli.formats.detections import DetectionRows
+
         for f in self.files:
             f.close()
-        columns = {name: writer.create_array(name, (0,) + shape, chunks=(chunk_rows,) + shape)
-                   for name, shape in (("camera", ()), ("frame", ()), ("marker", ()), ("marker_id", ()),
-                                       ("corners", (4, 2)), ("quality", (4,)), ("filled", ()))}
+        columns = DetectionRows(writer, len(self.files), self.n_frames)
         for c in range(len(self.files)):
             path = self.folder / f"{c:04d}.rows"
             total = path.stat().st_size // self.ROW.itemsize
             for first in range(0, total, self.BLOCK_ROWS):
                 rows = np.fromfile(path, dtype=self.ROW, count=min(self.BLOCK_ROWS, total - first),
                                    offset=first * self.ROW.itemsize)
-                values = {"camera": np.full(len(rows), c), "frame": rows["frame"], "marker": rows["marker"],
-                          "marker_id": rows["marker_id"], "corners": rows["corners"], "quality": rows["quality"],
-                          "filled": np.zeros(len(rows), bool)}
-                for name, array in columns.items():
-                    array.append(np.asarray(values[name], dtype=array.dtype))
+                # each chunk's rows were sorted by `add`, the chunks come in time order: in row order already
+                columns.append(np.full(len(rows), c), rows["frame"], rows["marker"], rows["marker_id"],
+                               rows["corners"], rows["quality"], ordered=True)
             path.unlink()
-        counts = self.counts.astype(np.int64)                         # (C, T), T >= 1
-        ends = np.cumsum(counts.ravel()).reshape(counts.shape)
-        offsets = np.concatenate([ends - counts, ends[:, -1:]], axis=1)
-        writer.write("offsets", offsets, chunks=(1, counts.shape[1] + 1))
         self.folder.rmdir()
-        return int(counts.sum())
+        return columns.finish()
 
 
 def _detections_attrs(rig, suit, n_frames: int) -> dict:
