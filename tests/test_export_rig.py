@@ -1,6 +1,7 @@
 """`soma export --rig` (one skinned mesh with morph targets, played by the motion) and `-f usd` (time-sampled meshes).
 
-The predictions are real: the tiny synthetic subject bound by soma annotate + soma bind, a closed-form linear model
+The predictions are real: the tiny synthetic subject bound by soma annotate + soma bind (examples/pipeline.sh's
+canonical store, which the session makes once: conftest.pipeline_run), a closed-form linear model
 trained by soma train on the residuals (soma residuals) of the true landmarks of its first shot (the truth store's,
 written as a tracks store), and soma infer on the held-out second shot, a bicep curl (125 frames, 2,500
 vertices, the 19 individual muscles). The rigged GLB is then evaluated by a glTF skinning + morph implementation
@@ -41,7 +42,7 @@ def js_dir(variable: str, package: str) -> str | None:
 
 
 @pytest.fixture(scope="module")
-def rig(tiny_subject, tmp_path_factory):
+def rig(tiny_subject, pipeline_run, tmp_path_factory):
     """Predictions of the tiny subject's held-out curl, and their flipbook GLB, rigged GLB and USD exports."""
     work = tmp_path_factory.mktemp("rig")
     subject = json.loads((tiny_subject / "subject.json").read_text())
@@ -60,14 +61,11 @@ def rig(tiny_subject, tmp_path_factory):
     def soma(*args):
         return manifest(run_soma(*args, cwd=work))
 
-    suit = tiny_subject / subject["suit"]
-    soma("annotate", tiny_subject / subject["atlas"], "--mesh", tiny_subject / subject["uv_mesh"], "--suit", suit,
-         "-o", "annotation.json")
-    soma("bind", tiny_subject, "--annotation", "annotation.json", "-o", "c.zarr")
-    soma("residuals", "t.zarr", "--bind", "c.zarr", "--motion", tiny_subject / train["motion"], "--bvh-units", "m",
+    canonical = pipeline_run[0] / "canonical.zarr"  # soma annotate, then soma bind --annotation
+    soma("residuals", "t.zarr", "--bind", canonical, "--motion", tiny_subject / train["motion"], "--bvh-units", "m",
          "-o", "r.zarr")
-    soma("train", "r.zarr", "--bind", "c.zarr", "--arch", "linear", "-o", "linear")
-    soma("infer", "linear", "--bind", "c.zarr", "--motion", tiny_subject / test["motion"], "--bvh-units", "m",
+    soma("train", "r.zarr", "--bind", canonical, "--arch", "linear", "-o", "linear")
+    soma("infer", "linear", "--bind", canonical, "--motion", tiny_subject / test["motion"], "--bvh-units", "m",
          "--individual-muscles", "-o", "p.zarr")
     layers = ["-l", "skin", "-l", "muscles"]
     records = {
@@ -77,7 +75,7 @@ def rig(tiny_subject, tmp_path_factory):
         "usd_rig": soma("export", "p.zarr", "-f", "usd", "--rig", *layers, "-o", "usd_rig"),
     }
     return {"work": work, "predictions": open_store(work / "p.zarr", "predictions"), "records": records,
-            "canonical": open_store(work / "c.zarr", "canonical")}
+            "canonical": open_store(canonical, "canonical"), "canonical_path": canonical}
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -287,7 +285,7 @@ def test_rig_straight_from_the_model_and_motion_with_a_frame_step(rig):
     """--model --motion (predicted on the way, never stored) with --frames 0:125:5: key k at 5 k / fps seconds."""
     work = rig["work"]
     motion = rig["predictions"].attrs["motion"]
-    manifest(run_soma("export", "--model", work / "linear", "--bind", work / "c.zarr", "--motion", motion,
+    manifest(run_soma("export", "--model", work / "linear", "--bind", rig["canonical_path"], "--motion", motion,
                       "--bvh-units", "m", "-f", "glb", "--rig", "--frames", "0:125:5", "-o", work / "rig_model"))
     gltf = Gltf(work / "rig_model" / "motion.glb")
     keys = gltf.read(gltf.doc.animations[0].samplers[0].input)[:, 0]
