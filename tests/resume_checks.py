@@ -1,7 +1,7 @@
 """Checks shared by the --resume tests of the store-writing stages (triangulate, filter, residuals).
 
 A run is interrupted as Ctrl-C interrupts it, after a given number of finished tasks
-(soma_cli.runtime.parallel.INTERRUPT_AFTER_ENV: the same place on every run, which a signal sent from outside
+(soma_cli.formats.store.INTERRUPT_AFTER_ENV: the same place on every run, which a signal sent from outside
 cannot promise on inputs this small), then continued with --resume.
 """
 
@@ -12,8 +12,7 @@ import json
 import numpy as np
 from conftest import run_soma
 
-from soma_cli.formats.store import open_store, partial_path
-from soma_cli.runtime.parallel import INTERRUPT_AFTER_ENV
+from soma_cli.formats.store import INTERRUPT_AFTER_ENV, open_store, partial_path
 
 EXIT_INTERRUPTED = 130
 

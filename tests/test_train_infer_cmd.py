@@ -310,3 +310,14 @@ def test_infer_retargets_a_motion_on_another_skeleton(data, piped):
     assert store.attrs["retarget"]["pairs"] == [[a, b] for a, b in zip(["root", "knee", "wrist"], JOINTS)]
     one_line_error(run_soma("infer", f / "m", "--motion", data["motion"], "--joint-map", joint_map,
                             "-o", f / "no2.zarr"), "--joint-map is for --retarget")
+
+
+def test_an_interrupted_infer_resumes_to_the_same_store(data, piped):
+    """Batches of 4 of the motion's 12 frames: stopped after the first and resumed, the uninterrupted store and
+    manifest; --resume with another --batch-size starts afresh."""
+    from resume_checks import check_resume
+
+    f = data["folder"]
+    args = ["infer", f / "m", "--motion", data["motion"], "--bvh-units", "m", "--individual-muscles",
+            "--batch-size", "4", "--device", "cpu"]
+    check_resume(args, f / "resumed.predictions.zarr", tasks=1, kind="predictions", changed_args=["--batch-size", "3"])

@@ -11,7 +11,7 @@ from typing import Optional
 import typer
 
 from soma_cli.commands.options import (bind_option, bvh_units_option, device_option, force_option, joint_map_option,
-                                       motion_option, motion_up_option, out_option, retarget_option,
+                                       motion_option, motion_up_option, out_option, resume_option, retarget_option,
                                        skeleton_tolerance_option, threads_option)
 from soma_cli.pipeline.infer import DEFAULT_BATCH, DEFAULT_THREADS
 
@@ -44,6 +44,7 @@ def infer(
         "store."),
     device: str = device_option('Where to run: auto = cuda when a GPU is available.'),
     force: bool = force_option('Replace the output if it exists.'),
+    resume: bool = resume_option(),
 ) -> None:
     """Deform the subject's layers with a motion: per frame D_musc, D_res = model(r*), then
     skin = LBS(S_bind + D_musc + D_res), muscle = LBS(M_bind + D_musc), bone = LBS(B_bind) (paper 4.1).
@@ -56,7 +57,9 @@ def infer(
     attribute "retarget" records the mapping), and the template must be
     the one the model was trained on (its digest is in the model). The store holds d_musc, d_res, skin,
     muscle, bone (T, N, 3), faces, and with --individual-muscles muscles (T, Nm, 3), muscle_faces, muscle_vertex_offsets
-    and attribute muscle_names. Prints one manifest line (kind "predictions") with frames and vertices.
+    and attribute muscle_names. Prints one manifest line (kind "predictions") with frames and vertices. A
+    run interrupted with --resume is continued by the same command with --resume: the batches written are
+    not predicted again.
     """
     from soma_cli.formats.manifest import emit, input_path
     from soma_cli.pipeline import infer as stage
@@ -64,4 +67,4 @@ def infer(
     emit(**stage.infer(input_path(model_dir, "model", "model folder"), motion, out, bind=bind, muscles=muscles,
                        muscle=muscle, bvh_units=bvh_units, retarget=retarget, joint_map=joint_map,
                        motion_up=motion_up, skeleton_tolerance=skeleton_tolerance,
-                       batch_size=batch_size, threads=threads, device=device, force=force))
+                       batch_size=batch_size, threads=threads, device=device, force=force, resume=resume))

@@ -494,6 +494,8 @@ class TaskLog:
         self.group = writer.group.require_group(TASK_LOG)
         self.n_tasks = int(n_tasks)
         self.results: dict[int, object] = {}
+        self.recorded = 0
+        self.interrupt_after = int(os.environ.get(INTERRUPT_AFTER_ENV) or 0) or None
         if writer.resumed:
             for index in range(self.n_tasks):
                 name = f"{index:06d}"
@@ -514,6 +516,14 @@ class TaskLog:
         self.group.create_array(f"{index:06d}", shape=data.shape, dtype="uint8", chunks=(max(data.size, 1),),
                                 overwrite=True)[...] = data
         self.results[index] = result
+        self.recorded += 1
+        if self.recorded == self.interrupt_after:
+            raise KeyboardInterrupt
+
+
+INTERRUPT_AFTER_ENV = "SOMA_TEST_INTERRUPT_AFTER_TASKS"
+"""Tests of --resume set it to N: a run stops as Ctrl-C stops it once it has recorded N finished tasks (the
+same place on every run, which a signal sent from outside cannot promise on a tiny input)."""
 
 
 def resume_fingerprint(parameters: dict, stores=()) -> str:

@@ -11,7 +11,9 @@ CPU of zarr's default Zstd, which would cost about as much as the networks (benc
 Every input check that needs no torch (the model folder and its config file, the canonical store, the muscle
 names, the BVH header and its skeleton) runs before torch is imported (seconds), so bad input fails at once.
 The BVH's frames are read a chunk at a time (formats.bvh_stream), so memory does not grow with the motion's
-length; a bad frame line found on the way fails the stage and leaves no store.
+length; a bad frame line found on the way fails the stage and leaves no store. With `resume`, each written
+chunk is recorded in the partial store (formats.store.TaskLog) and a rerun with the same model, template,
+motion and options predicts only the others.
 """
 
 from __future__ import annotations
@@ -35,18 +37,19 @@ DEFAULT_THREADS = 1
 def infer(model_dir: Path, motion: Path, out: Path | None = None, *, bind: Path | None = None, muscles: bool = False,
           muscle: str | None = None, bvh_units: str = DEFAULT_BVH_UNITS, retarget: bool = False,
           joint_map: Path | None = None, motion_up: str = "y", skeleton_tolerance: float = DEFAULT_SKELETON_TOLERANCE_M, batch_size: int = DEFAULT_BATCH,
-          threads: int = DEFAULT_THREADS, device: str = DEFAULT_DEVICE, force: bool = False) -> dict:
+          threads: int = DEFAULT_THREADS, device: str = DEFAULT_DEVICE, force: bool = False,
+          resume: bool = False) -> dict:
     """Predict the layers of `motion` (a BVH on the bind skeleton, `bvh_units` a unit) with the model folder
     `model_dir` into the predictions store `out` (default: the motion's name with .predictions.zarr) ->
     the manifest (kind "predictions"). bind: the canonical store (default the one the model records);
     muscles/muscle: also move all individual muscles, or only the one named. retarget: the motion is on another
     skeleton (joint_map, motion_up: pipeline.motion.plan_motion_retarget; the subject's world is y up).
-    InputError before any work
+    resume: keep an interrupted run's partial store and continue it. InputError before any work
     when the inputs do not belong together; ComputeError (nothing kept) when a prediction is not finite."""
     from soma_cli.body import residuals as core
     from soma_cli.formats.bvh_stream import open_bvh_stream
     from soma_cli.formats.manifest import default_output
-    from soma_cli.formats.store import create_store
+    from soma_cli.formats.store import create_store, resume_fingerprint
 
     # 1. Options, the template, the motion: every check that needs no torch, before any work.
     model_dir = Path(model_dir)
@@ -102,8 +105,12 @@ def infer(model_dir: Path, motion: Path, out: Path | None = None, *, bind: Path 
         attrs["retarget"] = retarget_record
     step = max(1, min(batch_size, n_frames))
     codecs = [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]
-    with create_store(out, "predictions", force=force, inputs=[model_dir, setup.canonical_path, motion],
-                      attrs=attrs) as writer, ThreadPoolExecutor(max_workers=1) as background:
+    from soma_cli.model.checkpoint import CONFIG_FILE, WEIGHTS_FILE
+
+    fingerprint = resume_fingerprint({**attrs, "step": step, "device": str(torch_device), "threads": threads},
+                                     [model_dir / CONFIG_FILE, model_dir / WEIGHTS_FILE, setup.canonical_path, motion])
+    with create_store(out, "predictions", force=force, resume=resume, inputs=[model_dir, setup.canonical_path, motion],
+                      attrs=attrs, fingerprint=fingerprint) as writer, ThreadPoolExecutor(max_workers=1) as background:
         layers = {name: writer.create_array(name, (n_frames, n_vertices, 3), chunks=(step, n_vertices, 3),
                                             compressors=codecs)
                   for name in LAYER_KEYS}
@@ -115,15 +122,25 @@ def infer(model_dir: Path, motion: Path, out: Path | None = None, *, bind: Path 
             writer.write("muscle_vertex_offsets", selected["offsets"])
         writer.write("faces", canonical["faces"])
 
+        finished = writer.task_log(-(-n_frames // step))  # one task a chunk of `step` frames
+        if writer.resumed:
+            log.info(f"{out}: resuming, {finished.n_tasks - len(finished.pending())} of {finished.n_tasks} tasks "
+                     "already done")
+
         def write(frames: slice, outputs: dict) -> int:
             for name, array in layers.items():
                 array[frames] = outputs[name]
+            finished.finish(frames.start // step)
             return frames.stop - frames.start
 
         pending = None
         with log.progress("infer", total=n_frames, unit="frames") as advance:
             start = 0
             for raw in stream.chunks(step):  # to the file's end: a frame count that does not match is an error
+                if start // step in finished.results:  # written by the run this one resumes
+                    advance(raw.n_frames)
+                    start += raw.n_frames
+                    continue
                 window = raw.scaled(units_m)
                 if plan is None:
                     rotations = window.local_rotations()

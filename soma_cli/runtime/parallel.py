@@ -211,27 +211,6 @@ def run_tasks(function: Callable, tasks: Sequence, *, workers: int | None = None
     tasks = list(tasks)
     if not tasks:
         return
-    interrupt_after = os.environ.get(INTERRUPT_AFTER_ENV)
-    if interrupt_after:
-        yield from _interrupted_after(int(interrupt_after), _run(function, tasks, workers, scheduler))
-        return
-    yield from _run(function, tasks, workers, scheduler)
-
-
-INTERRUPT_AFTER_ENV = "SOMA_TEST_INTERRUPT_AFTER_TASKS"
-"""Tests of --resume set it to N: a run stops as Ctrl-C stops it once N tasks have given their result (the
-same place on every run, which a signal sent from outside cannot promise on a tiny input)."""
-
-
-def _interrupted_after(count: int, results):
-    for finished, item in enumerate(results):
-        if finished >= count:
-            results.close()
-            raise KeyboardInterrupt
-        yield item
-
-
-def _run(function, tasks, workers, scheduler):
     if scheduler:
         yield from _run_dask(function, tasks, scheduler)
         return
