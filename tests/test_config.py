@@ -5,7 +5,7 @@ import tomllib
 
 import numpy as np
 
-from conftest import DATA, run_soma
+from conftest import DATA, run_soma, run_soma_in_process
 
 WALK = DATA / "bvh" / "bvh-toolbox-walk01" / "walk01.bvh"
 
@@ -114,14 +114,15 @@ def test_every_renamed_option_still_works_under_its_old_name():
 
     root = typer.main.get_command(app)
     assert RENAMED_OPTIONS
-    for (command, old), new in RENAMED_OPTIONS.items():
+    for k, ((command, old), new) in enumerate(RENAMED_OPTIONS.items()):
         params = {opt: p for p in root.commands[command].params for opt in getattr(p, "opts", [])}
         assert new in params and old not in params, (command, old, new)
         value = [] if params[new].is_flag else ["x"]
-        r = run_soma(command, old, *value, "--help")
+        soma = run_soma if k == 0 else run_soma_in_process  # one real process; the rest without its start
+        r = soma(command, old, *value, "--help")
         assert r.returncode == 0, (command, old, r.stderr)
         assert f"soma {command} {old} is now {new}" in r.stderr
-        r = run_soma(command, f"{old}-typo", *value, "--help")
+        r = soma(command, f"{old}-typo", *value, "--help")
         assert r.returncode == 2  # only the exact old names are rewritten
 
 
