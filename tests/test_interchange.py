@@ -43,18 +43,15 @@ def parse_trc_text(path: Path):
 
 
 @pytest.fixture(scope="module")
-def tiny_tracks(tiny_subject, tmp_path_factory):
-    """The tiny subject's first shot as a tracks store (real detect + triangulate): 480 landmarks, most
-    of them missing in most frames."""
-    folder = tmp_path_factory.mktemp("tracks")
+def tiny_tracks(tiny_subject, pipeline_run):
+    """The tiny subject's first shot as a tracks store (real detect + triangulate: examples/pipeline.sh's, which
+    the session runs once, conftest.pipeline_run): 480 landmarks, most of them missing in most frames."""
     shot = sorted((tiny_subject / "shots").iterdir())[0]
-    detections = manifest(run_soma("detect", shot / "videos", "--suit", tiny_subject / "suit" / "suit.json", "-o",
-                                   folder / "x.detections.zarr", "-j", "1"))
-    manifest(run_soma("triangulate", detections["path"], "-o", folder / "x.tracks.zarr", "-j", "1"))
-    points = open_store(folder / "x.tracks.zarr", "tracks").read("points")
+    tracks = pipeline_run[0] / f"{shot.name}.tracks.zarr"
+    points = open_store(tracks, "tracks").read("points")
     present = np.isfinite(points).all(axis=2)
     assert 0.02 < present.mean() < 0.98 and points.shape[1] > 255  # gaps, and more labels than one C3D parameter
-    return folder / "x.tracks.zarr"
+    return tracks
 
 
 # ---------------------------------------------------------------------------------------------------------
