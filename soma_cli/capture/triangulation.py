@@ -9,19 +9,23 @@ landmark. Eq. (1) has no closed form, so it is solved in three steps, each a fun
 
 1. `triangulate_dlt`: the linear (DLT) estimate from undistorted coordinates and the linear projection
    matrices P_j = K_j [R_j | t_j]; every point at once.
-2. `triangulate_robust`: the DLT with rejection of views that disagree with the others (misread marker
-   ids, false detections), which picks the view set V_{k,t} of Eq. (1).
+2. `triangulate_robust` (`triangulate_robust_views`): the DLT with rejection of views that disagree with
+   the others (misread marker ids, false detections), which picks the view set V_{k,t} of Eq. (1).
 3. `refine_reprojection`: Levenberg-Marquardt on Eq. (1) itself, through the full distortion model of
    `soma_cli.capture.camera_model.project`, started from step 2.
 
-`triangulate_views` chains the three for distorted pixel detections and a calibrated rig.
-`assign_instances` separates the detections of a marker id printed more than once on the suit.
+`triangulate_views` (`triangulate_view_lists`) chains the three for distorted pixel detections and a
+calibrated rig. `assign_instances` separates the detections of a marker id printed more than once on the
+suit.
 
 Shapes follow aniposelib's cameras.py: C cameras, N points; 2D points are (C, N, 2), 3D points
-(N, 3); NaN means "not seen" / "not triangulated". Coordinates of 2D points must match P: undistorted
-pixels with P = K [R | t] (the default everywhere here, so error gates are in pixels), or undistorted
-normalised coordinates with P = [R | t]. Array functions raise ValueError for arrays of the wrong
-shape (a bug in the caller).
+(N, 3); NaN means "not seen" / "not triangulated". A capture's points are each seen by a few of many
+cameras (~10 of the paper's 120), so the work is done on lists of views instead: view v is camera[v]
+(V,) seeing point[v] (V,) at points2d[v] (V, 2) (`triangulate_view_lists`, `triangulate_robust_views`;
+the (C, N, 2) functions turn their arrays into such lists), and time and memory go with V, not C x N.
+Coordinates of 2D points must match P: undistorted pixels with P = K [R | t] (the default everywhere
+here, so error gates are in pixels), or undistorted normalised coordinates with P = [R | t]. Array
+functions raise ValueError for arrays of the wrong shape (a bug in the caller).
 """
 
 from __future__ import annotations
