@@ -7,6 +7,7 @@ Anything else that escapes a command is a bug: exit 1 with a one-line summary, t
 
 from __future__ import annotations
 
+import errno
 import json
 
 EXIT_OK = 0
@@ -59,3 +60,18 @@ def read_error(source, error: BaseException, what: str, expected: str | None = N
     if isinstance(error, RecursionError):
         return InputError(f"{source}: JSON nested too deeply; expected {expected}")
     return InputError(f"{source}: not valid JSON: {' '.join(str(error).split())[:120]}; expected {expected}")
+
+
+_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+_REFUSED = (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR, errno.ENOENT)
+
+
+def write_error(path, error: OSError) -> InputError:
+    """The one line for a file that could not be written (formats.textfile's atomic writes, the model's files),
+    with what to do for a full disk and for a place this user may not write."""
+    line = f"{path}: cannot write: {error.strerror or error}"
+    if error.errno in _FULL:
+        return InputError(f"{line}; free space or choose another output")
+    if error.errno in _REFUSED:
+        return InputError(f"{line}; choose an output where this user may write")
+    return InputError(line)

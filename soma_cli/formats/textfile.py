@@ -10,7 +10,7 @@ import os
 import uuid
 from pathlib import Path
 
-from soma_cli.errors import InputError, read_error
+from soma_cli.errors import InputError, read_error, write_error
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
@@ -29,7 +29,7 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
         os.replace(temporary, path)
     except OSError as error:
         _remove(temporary)
-        raise InputError(f"{path}: cannot write: {error.strerror or error}") from None
+        raise write_error(path, error) from None
     except BaseException:
         _remove(temporary)
         raise

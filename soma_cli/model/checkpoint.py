@@ -23,6 +23,7 @@ anything is built from it.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -32,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from soma_cli.errors import InputError, read_error
+from soma_cli.errors import InputError, read_error, write_error
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "weights.safetensors"
@@ -225,23 +226,17 @@ CHECKPOINT_DIGESTS_KEY = "sha256"  # in a checkpoint's state.json: file name -> 
 def _write_atomic(path: Path, data: bytes) -> None:
     """`data` to a temporary beside `path`, then renamed over it. Plain open(): the file's mode follows the
     umask (safetensors' own writer creates 0600 files, unreadable to the other users of a shared model).
-    A write the file system refuses (full disk, no permission) is the user's to fix: InputError."""
-    import errno
-
+    A write the file system refuses (full disk, no permission) is the user's to fix: errors.write_error."""
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         with open(tmp, "wb") as stream:
             stream.write(data)
         os.replace(tmp, path)
     except OSError as error:
-        tmp.unlink(missing_ok=True)
-        if error.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
-            raise InputError(f"{path}: cannot write: {error.strerror or error}; free space or choose another "
-                             "output") from None
-        if error.errno in (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR, errno.ENOENT):
-            raise InputError(f"{path}: cannot write: {error.strerror or error}; choose an output where this "
-                             "user may write") from None
-        raise
+        # on a read-only file system the unlink fails too (EROFS): that must not replace the error reported
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise write_error(path, error) from None
 
 
 def _write_json(path: Path, data) -> None:
