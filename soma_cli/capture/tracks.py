@@ -493,8 +493,8 @@ def resolve_instances(rows: DetectionRows, rig: CameraRig, copies: np.ndarray, p
         corner_camera = np.repeat(rows.camera[in_frame], CORNERS_PER_MARKER)
         undistorted = camera_model.undistort_points(rows.corners[in_frame].reshape(-1, 1, 2), K[corner_camera],
                                                     dist[corner_camera], output="pixels")
-        centre = undistorted.reshape(-1, CORNERS_PER_MARKER, 2).mean(axis=1)  # NaN when a corner is missing:
-        # such a detection joins no cluster
+        # NaN when a corner is missing: such a detection joins no cluster
+        centre = undistorted.reshape(-1, CORNERS_PER_MARKER, 2).mean(axis=1)
         ids, group = np.unique(rows.marker_id[in_frame], return_inverse=True)
         group = group.ravel()
         first_row = in_frame[np.unique(group, return_index=True)[1]]
