@@ -2,7 +2,7 @@
 the capture's own frames.
 
 The capture is the tiny synthetic subject's first shot (6 rendered MJPG videos), detected and triangulated by
-the real CLI. Every check reads pixels of the written images at positions computed here, independently of
+the real CLI (examples/pipeline.sh's stores, which the session makes once: conftest.pipeline_run). Every check reads pixels of the written images at positions computed here, independently of
 soma: the detected corners straight from the detections store, the reprojected tracks by OpenCV's
 projectPoints with the calibration's numbers. Real data: OpenCV's ChArUco tutorial photo as a one-frame
 capture, its drawn corners checked against OpenCV's own test corners (tests/data holds no real multi-camera
@@ -26,17 +26,18 @@ FRAMES = (0, 3)
 
 
 @pytest.fixture(scope="module")
-def capture(tiny_subject, tmp_path_factory):
+def capture(tiny_subject, pipeline_run, tmp_path_factory):
     work = tmp_path_factory.mktemp("overlay")
     subject = json.loads((tiny_subject / "subject.json").read_text())
-    videos = tiny_subject / subject["shots"][0]["videos"]
-    manifest(run_soma("detect", videos, "--suit", tiny_subject / subject["suit"], "-o", work / "d.zarr", "-j", "1"))
-    manifest(run_soma("triangulate", work / "d.zarr", "-o", work / "t.zarr", "-j", "1"))
-    record = manifest(run_soma("export", work / "t.zarr", "--videos", videos, "-f", "png", "--frames",
+    shot = subject["shots"][0]
+    videos = tiny_subject / shot["videos"]
+    stores = {kind: pipeline_run[0] / f"{shot['name']}.{kind}.zarr" for kind in ("detections", "tracks")}
+    record = manifest(run_soma("export", stores["tracks"], "--videos", videos, "-f", "png", "--frames",
                                f"{FRAMES[0]}:{FRAMES[1]}", "-o", work / "png"))
     cameras = json.loads((tiny_subject / subject["cameras"]).read_text())["cameras"]
-    return {"work": work, "videos": videos, "record": record, "cameras": cameras,
-            "detections": open_store(work / "d.zarr", "detections"), "tracks": open_store(work / "t.zarr", "tracks")}
+    return {"work": work, "videos": videos, "record": record, "cameras": cameras, "stores": stores,
+            "detections": open_store(stores["detections"], "detections"),
+            "tracks": open_store(stores["tracks"], "tracks")}
 
 
 def _rows(detections, camera: int, frame: int):
@@ -129,7 +130,7 @@ def test_reprojected_tracks_are_rings_coloured_by_their_error(capture):
 
 
 def test_a_detections_store_draws_its_corners_alone_and_mp4_keeps_the_video_size(capture, tmp_path):
-    record = manifest(run_soma("export", capture["work"] / "d.zarr", "--videos", capture["videos"], "--camera",
+    record = manifest(run_soma("export", capture["stores"]["detections"], "--videos", capture["videos"], "--camera",
                                "cam002", "--frames", "0:8", "-o", tmp_path / "mp4"))
     assert record["format"] == "mp4" and record["cameras"] == ["cam002"] and record["frames"] == 8
     video = cv2.VideoCapture(str(tmp_path / "mp4" / "cam002.mp4"))
@@ -149,7 +150,7 @@ def test_a_detections_store_draws_its_corners_alone_and_mp4_keeps_the_video_size
 
 
 def test_overlay_bad_input_is_one_line(capture, tmp_path):
-    t, videos = capture["work"] / "t.zarr", capture["videos"]
+    t, videos = capture["stores"]["tracks"], capture["videos"]
     one_line_error(run_soma("export", t, "--videos", videos, "-f", "glb", "-o", tmp_path / "a"), "-f png or mp4")
     one_line_error(run_soma("export", t, "--videos", videos, "--camera", "cam9", "-o", tmp_path / "b"), "cam9")
     one_line_error(run_soma("export", t, "--videos", videos, "--layer", "skin", "-o", tmp_path / "c"), "--layer")
