@@ -13,7 +13,7 @@ import json
 
 import cv2
 import pytest
-from conftest import run_soma
+from conftest import run_soma, run_soma_in_process
 from test_train_infer_cmd import manifest, one_line_error
 
 FRAMES = 4
@@ -106,7 +106,7 @@ def test_info_on_overlay_and_rig_records_of_odd_types_never_fails_internally(ove
             odd.update({"drawn": value} if name == "overlay" else {"layers": {}, "rig": {"skin": value}})
             (folder / "export.json").write_text(json.dumps(odd))
             for args in ((folder,), ("--json", folder)):
-                r = run_soma("info", *args)
+                r = run_soma_in_process("info", *args)  # soma_cli.app.main's error handling, no process start
                 assert r.returncode in (0, 2) and "internal error" not in r.stderr, (name, value, r.stderr)
 
 
