@@ -1,6 +1,11 @@
+import atexit
+import functools
+import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -78,29 +83,40 @@ def data_dir():
     return DATA
 
 
-@pytest.fixture(scope="session")
-def tiny_subject(tmp_path_factory):
-    """The tiny synthetic subject, built once per test session by the real CLI (about 1.5 min)."""
+@functools.lru_cache(maxsize=1)
+def tiny_subject_folder() -> tuple[Path, str]:
+    """The tiny synthetic subject, built once per test session by the real CLI (`soma synth --preset tiny
+    --seed 0 --preview`, about 1.5 min) -> (its folder, the manifest line soma synth printed). Shared by the
+    tiny_subject fixture and by tests that need the subject outside a fixture (test_bind_cmd)."""
     reuse = os.environ.get("SOMA_TEST_TINY_SUBJECT")  # developers: reuse a subject built earlier
     if reuse:
-        return Path(reuse)
-    root = tmp_path_factory.mktemp("subject")
+        return Path(reuse), json.dumps({"kind": "subject", "path": str(Path(reuse).resolve())})
+    root = Path(tempfile.mkdtemp(prefix="soma-tiny-subject-"))
+    atexit.register(shutil.rmtree, root, True)
     out = root / "tiny"
     r = run_soma("synth", "-o", out, "--preset", "tiny", "--seed", "0", "--preview", timeout=1800)
     assert r.returncode == 0, r.stderr[-3000:]
-    return out
+    return out, r.stdout.strip().splitlines()[-1]
+
+
+@pytest.fixture(scope="session")
+def tiny_subject():
+    """The tiny synthetic subject's folder (tiny_subject_folder)."""
+    return tiny_subject_folder()[0]
 
 
 @pytest.fixture(scope="session")
 def pipeline_run(tiny_subject, tmp_path_factory):
-    """examples/pipeline.sh on the tiny subject, once per test session (test_pipeline, test_api): (work folder,
-    the CompletedProcess). Its stdout and stderr are kept beside the work folder (pipeline.stdout, .stderr)."""
+    """examples/pipeline.sh on the tiny subject, once per test session (test_pipeline, test_api and the tests
+    reusing its stores): (work folder, the CompletedProcess). Its stdout and stderr are kept beside the work
+    folder (pipeline.stdout, .stderr)."""
     reuse = os.environ.get("SOMA_TEST_PIPELINE_WORK")  # developers: a work folder of an earlier session's run
     if reuse:
         work = Path(reuse)
         logs = [(work.parent / f"pipeline.{name}").read_text() for name in ("stdout", "stderr")]
         return work, subprocess.CompletedProcess(["bash", "examples/pipeline.sh", "tiny", str(work)], 0, *logs)
-    env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+    env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject),
+           "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
     work = tmp_path_factory.mktemp("pipeline") / "work"
     r = subprocess.run(["bash", str(REPO / "examples/pipeline.sh"), "tiny", str(work)], env=env,
                        capture_output=True, text=True, timeout=1800)

@@ -7,8 +7,8 @@ the bundled MakeHuman body decimated to 2,500 vertices, its muscle and bone laye
 layout (soma_cli.formats.subject), plus `true.annotation.json`: the atlas pixels of the true corners of
 every marker but three (declared missing), i.e. a perfect manual annotation.
 
-`tiny_synth_subject` (shared with tests/test_bind_manual.py) is the folder `soma synth --preset tiny
---no-render` writes, for the end-to-end test against its truth store.
+`tiny_synth_subject` (shared with tests/test_bind_manual.py) is the folder `soma synth --preset tiny` writes
+(the session's tiny subject, conftest.tiny_subject_folder), for the end-to-end test against its truth store.
 """
 
 from __future__ import annotations
@@ -118,23 +118,13 @@ def synthetic_subject() -> dict:
             "skeleton": skeleton}
 
 
-@lru_cache(maxsize=1)
 def tiny_synth_subject() -> tuple[Path, str]:
-    """`soma synth DIR --preset tiny --no-render` (about a minute, once per process; shared with
-    tests/test_bind_manual.py) -> the subject folder and the manifest line soma synth printed."""
-    import os
-    import subprocess
-    import sys
+    """The session's tiny subject, `soma synth DIR --preset tiny` (conftest.tiny_subject_folder: built once,
+    shared with the tiny_subject fixture and tests/test_bind_manual.py; bind reads none of its videos) -> the
+    subject folder and the manifest line soma synth printed."""
+    from conftest import tiny_subject_folder
 
-    reuse = os.environ.get("SOMA_TEST_TINY_SUBJECT")  # developers: a tiny subject built earlier (videos or not)
-    if reuse:
-        return Path(reuse), json.dumps({"kind": "subject", "path": str(Path(reuse).resolve())})
-    folder = Path(tempfile.mkdtemp(prefix="soma-tiny-")) / "tiny"
-    atexit.register(shutil.rmtree, folder.parent, True)
-    result = subprocess.run([sys.executable, "-m", "soma_cli", "synth", str(folder), "--preset", "tiny", "--no-render"],
-                            capture_output=True, text=True, timeout=900)
-    assert result.returncode == 0, result.stderr[-3000:]
-    return folder, result.stdout.strip().splitlines()[-1]
+    return tiny_subject_folder()
 
 
 def bound_canonical(subject: dict) -> Path:
@@ -326,7 +316,7 @@ def test_bad_inputs_are_one_line_errors(subject, tmp_path):
 
 @pytest.mark.slow
 def test_bind_a_synth_subject(tmp_path):
-    """`soma synth --preset tiny --no-render | soma bind`: the subject folder soma synth writes binds (its
+    """`soma synth --preset tiny | soma bind`: the subject folder soma synth writes binds (its
     manifest line on stdin names it), the landmarks found by searching the atlas match the truth's corners
     (median <= 0.5 mm, max <= 2 mm: corners that would need a long extrapolation beyond a chart border are
     refused, soma_cli.anatomy.atlas.DEFAULT_MAX_EXTRAPOLATION_M), and the per-landmark marker -> muscle map

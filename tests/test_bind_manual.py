@@ -1,6 +1,6 @@
 """`soma annotate` + manual corners + `soma bind` on a tiny synthetic subject, against its truth.
 
-The subject: `soma synth DIR --preset tiny --no-render` (tests/test_bind_cmd.py `tiny_synth_subject`, built
+The subject: `soma synth DIR --preset tiny`, the session's tiny subject (tests/test_bind_cmd.py `tiny_synth_subject`, built
 once per process; 120 markers of 3 cm on a 2,500-vertex body, a 2048 x 2048 atlas). The atlas search of
 `soma annotate` lists the markers it could not place (markers cut by a texture seam, and reads refused
 because a corner would need a long extrapolation beyond a chart border); this test then plays the user:
