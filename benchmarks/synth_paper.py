@@ -5,6 +5,7 @@ coverage and LBS error it gives.
     python benchmarks/synth_paper.py build OUT [--shots LIST]
     python benchmarks/synth_paper.py triangulate DETECTIONS --canonical CANONICAL --work DIR [--before REV]
         [--before-options "-j 1 --chunk-frames 25"] [--options "..."]
+    SOMA_TIMES=DIR bash examples/pipeline.sh paper WORK; python benchmarks/synth_paper.py stages DIR
 
 rigs: for candidate studios, the share of marker-frames (6 frames of each of the ten exercises, posed by
 LBS) that the detection model (synthetic.detection_model: black side >= what ArUco needs at the view angle,
@@ -24,6 +25,9 @@ two workers of 6-7 GB: -j 1 --chunk-frames 25 is what fitted). For each: wall ti
 processes, the peak resident memory of the main process and of its largest worker (psutil, polled every
 0.1 s), the load average; then the two tracks stores compared (same points missing, n_views, largest
 point difference in mm).
+stages: the /usr/bin/time -v reports examples/pipeline.sh writes with SOMA_TIMES=DIR (one per command: synth,
+annotate, bind, SHOT.triangulate/filter/residuals, score_capture, train, train_linear, export, eval) as a
+Markdown table: wall, CPU (user + system) and peak resident memory of each, in the order they finished.
 Results: benchmarks/results/synth_paper.md.
 """
 
@@ -243,6 +247,39 @@ def triangulate_shot(detections: Path, canonical: Path, work: Path, before: str 
         print("\n" + compare_tracks(runs[0][3], runs[1][3]))
 
 
+def time_report(path: Path) -> dict:
+    """One /usr/bin/time -v report -> wall and CPU seconds, peak resident memory in GB."""
+    fields = {}
+    for line in path.read_text().splitlines():
+        key, _, value = line.strip().rpartition(": ")
+        fields[key] = value
+    wall = 0.0
+    for part in fields["Elapsed (wall clock) time (h:mm:ss or m:ss)"].split(":"):
+        wall = wall * 60 + float(part)
+    return {"wall": wall, "cpu": float(fields["User time (seconds)"]) + float(fields["System time (seconds)"]),
+            "rss_gb": int(fields["Maximum resident set size (kbytes)"]) / 1e6, "status": int(fields["Exit status"])}
+
+
+def stages(folder: Path) -> None:
+    reports = sorted(folder.glob("*.time"), key=lambda path: path.stat().st_mtime)
+    if not reports:
+        sys.exit(f"synth_paper.py: no *.time reports in {folder}; run SOMA_TIMES={folder} bash examples/pipeline.sh")
+    print("| stage | wall (s) | CPU (s) | CPU / wall | peak RSS (largest process) | exit |")
+    print("|---|---|---|---|---|---|")
+    total_wall = total_cpu = 0.0
+    for path in reports:
+        if "Exit status" not in path.read_text():  # time writes its report when the command ends
+            print(f"| {path.stem} | running | | | | |")
+            continue
+        r = time_report(path)
+        total_wall, total_cpu = total_wall + r["wall"], total_cpu + r["cpu"]
+        share = r["cpu"] / max(r["wall"], 1e-9)
+        print(f"| {path.stem} | {r['wall']:.0f} | {r['cpu']:.0f} | {share:.2f} "
+              f"| {r['rss_gb']:.2f} GB | {r['status']} |")
+    # the chain of a shot runs as one pipe: its stages overlap, so the sum of walls overstates the job's wall
+    print(f"| all (sum; a shot's piped stages overlap) | {total_wall:.0f} | {total_cpu:.0f} | | | |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="what", required=True)
@@ -258,8 +295,12 @@ def main() -> None:
     t.add_argument("--before", default=None, help="a commit whose code is measured too")
     t.add_argument("--before-options", default="-j 1 --chunk-frames 25")
     t.add_argument("--options", default="")
+    st = sub.add_parser("stages")
+    st.add_argument("folder", type=Path)
     args = parser.parse_args()
-    if args.what == "rigs":
+    if args.what == "stages":
+        stages(args.folder)
+    elif args.what == "rigs":
         rigs(args.suit)
     elif args.what == "triangulate":
         args.work.mkdir(parents=True, exist_ok=True)
