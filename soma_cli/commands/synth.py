@@ -7,7 +7,8 @@ from typing import Optional
 
 import typer
 
-from soma_cli.commands.options import force_option, out_option, seed_option, workers_option
+from soma_cli.commands.options import (force_option, out_option, resume_option, scheduler_option, seed_option,
+                                       workers_option)
 from soma_cli.pipeline.synth import DEFAULT_CALIBRATION_FRAMES, DEFAULT_PRESET, DEFAULT_SEED
 
 
@@ -27,7 +28,14 @@ def synth(
     seed: int = seed_option(
         DEFAULT_SEED, "Seed of every random choice: the same seed gives the same subject."),
     workers: Optional[int] = workers_option("rendering tasks (a shot's truth, one camera's video)",
-                                               "the number of CPUs this process may use", scheduler=False),
+                                               "the number of CPUs this process may use"),
+    scheduler: Optional[str] = scheduler_option(
+        "shots' truth and rendering tasks", "the output folder's parent (the videos are written there)"),
+    resume: bool = resume_option(
+        "Continue an unfinished run with the same options (interrupted, killed, or failed while running with "
+        "--resume): the shots' truths and videos it finished are not made again and the subject is the same "
+        "as an uninterrupted run's; with other options the run starts afresh. Not for --minutes or the paper "
+        "preset (written in time chunks)."),
     no_render: bool = typer.Option(False, "--no-render", help="Write everything but the videos."),
     preview: bool = typer.Option(False, "--preview", help="Also write preview.png, a contact sheet of every camera."),
     vertices: Optional[int] = typer.Option(
@@ -101,4 +109,5 @@ def synth(
         raise InputError("give the subject folder to create: soma synth -o DIR")
     emit(**synth_subject(out, preset=preset, seed=seed, workers=workers, no_render=no_render, preview=preview,
                          vertices=vertices, shots=shots, duration=duration, minutes=minutes, force=force,
-                         calibration=calibration, calibration_frames=calibration_frames))
+                         calibration=calibration, calibration_frames=calibration_frames, resume=resume,
+                         scheduler=scheduler))

@@ -22,7 +22,8 @@ DEFAULT_CALIBRATION_FRAMES = 250  # synthetic.calibration_shot.DEFAULT_FRAMES, k
 def synth(out: Path, *, preset: str = DEFAULT_PRESET, seed: int = DEFAULT_SEED, workers: int | None = None,
           no_render: bool = False, preview: bool = False, vertices: int | None = None, shots: str | None = None,
           duration: float | None = None, minutes: float | None = None, force: bool = False,
-          calibration: bool = False, calibration_frames: int = DEFAULT_CALIBRATION_FRAMES) -> dict:
+          calibration: bool = False, calibration_frames: int = DEFAULT_CALIBRATION_FRAMES, resume: bool = False,
+          scheduler: str | None = None) -> dict:
     """Build the synthetic subject folder `out` (see `soma synth --help` for what it holds) -> the manifest
     record {"kind": "subject", "path", "preset", "seed", "shots", and the subject's counts}.
 
@@ -33,9 +34,13 @@ def synth(out: Path, *, preset: str = DEFAULT_PRESET, seed: int = DEFAULT_SEED, 
     `out`. Bad options or an unwritable folder: InputError, and nothing is left behind.
     calibration: also film the calibration shot (synthetic.calibration_shot, `calibration_frames` frames); when
     `out` is already a subject folder (and not force), only that shot is added to it.
+    resume: keep the partial folder of a run with the same options that was interrupted, killed or failed
+    while running with resume, and skip its finished shot truths and videos (the subject is the same as an
+    uninterrupted run's); with other options the run starts afresh. scheduler: a Dask scheduler address for
+    the shots' truth and render tasks (runtime.parallel.scheduler_address), instead of `workers` processes.
     """
-    from soma_cli.runtime.parallel import default_workers
-    from soma_cli.synthetic.subject import build_subject, presets
+    from soma_cli.runtime.parallel import default_workers, scheduler_address
+    from soma_cli.synthetic.subject import TASK_RECORDS, build_subject, presets
 
     out = Path(out)
     if calibration and not force and (out / "subject.json").is_file():
@@ -80,32 +85,45 @@ def synth(out: Path, *, preset: str = DEFAULT_PRESET, seed: int = DEFAULT_SEED, 
     from soma_cli.formats.store import check_output_parent
 
     check_output_parent(out)
+    if resume and (minutes is not None or chosen.chunked):
+        raise InputError(f"--resume: {'a --minutes recording' if minutes is not None else f'the {preset} preset'} "
+                         "is written in time chunks, which synth cannot resume; run without --resume")
     partial = out.parent / f".{out.name}.partial"
-    if partial.exists():
+    render = False if no_render or minutes is not None else None
+    fingerprint = _fingerprint(chosen, seed=seed, render=render, preview=preview, calibration=calibration,
+                               calibration_frames=calibration_frames)
+    record = partial / TASK_RECORDS / "fingerprint"
+    if partial.exists() and not (resume and record.is_file() and record.read_text() == fingerprint):
         shutil.rmtree(partial)
+    if resume:
+        record.parent.mkdir(parents=True, exist_ok=True)
+        record.write_text(fingerprint)
     started = time.perf_counter()
     try:
-        meta = build_subject(partial, chosen, seed=seed, workers=workers or default_workers(),
-                             render=False if no_render or minutes is not None else None, preview=preview,
-                             minutes=minutes)
+        meta = build_subject(partial, chosen, seed=seed, workers=workers or default_workers(), render=render,
+                             preview=preview, minutes=minutes, resume=resume,
+                             scheduler=scheduler_address(scheduler))
         if calibration:
             from soma_cli.synthetic.calibration_shot import add_calibration_shot
 
             add_calibration_shot(partial, n_frames=calibration_frames, workers=workers or default_workers())
     except BaseException as error:
-        shutil.rmtree(partial, ignore_errors=True)
+        if not resume:  # with --resume the finished tasks stay for the next run
+            shutil.rmtree(partial, ignore_errors=True)
         if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES,
                                                           errno.EPERM):
             # the file system's refusal (full, read-only, not ours) is the user's to fix: one line naming it
             what_to_do = "free space" if error.errno in (errno.ENOSPC, errno.EDQUOT) else \
                 "choose a folder where this user may write"
-            raise InputError(f"{out}: cannot write the subject: {error.strerror or error}; nothing was left "
-                             f"behind; {what_to_do}") from None
+            left = "the finished shots were kept for --resume" if resume else "nothing was left behind"
+            raise InputError(f"{out}: cannot write the subject: {error.strerror or error}; {left}; "
+                             f"{what_to_do}") from None
         raise
     # subject.json names the folder it is written for, set before the rename: a kill between the two would
     # leave a finished subject named after the partial folder
     from soma_cli.formats.subject import load_subject, write_subject_json
 
+    shutil.rmtree(partial / TASK_RECORDS, ignore_errors=True)
     fixed = load_subject(partial).meta
     fixed["name"] = out.name
     write_subject_json(partial, {k: v for k, v in fixed.items() if k not in ("format", "version")})
@@ -120,3 +138,13 @@ def synth(out: Path, *, preset: str = DEFAULT_PRESET, seed: int = DEFAULT_SEED, 
     log.info(f"synth: {out} done in {time.perf_counter() - started:.0f} s")
     return {"kind": "subject", "path": str(out), "preset": preset, "seed": seed, "shots": len(meta["shots"]),
             **meta["counts"]}
+
+
+def _fingerprint(preset, **options) -> str:
+    """What a resumed run must share with the run it continues: the preset as chosen (shots, duration,
+    vertices...) and the options that change what is written (not the workers or the scheduler)."""
+    from dataclasses import asdict
+
+    from soma_cli.formats.store import resume_fingerprint
+
+    return resume_fingerprint({"preset": asdict(preset), **options})

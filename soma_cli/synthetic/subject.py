@@ -250,13 +250,81 @@ def _render_shot_camera(task) -> tuple[str, int]:
     return str(path), n
 
 
+TASK_RECORDS = ".soma_tasks"
+"""The folder of a partial subject folder that records its finished tasks (soma synth --resume; removed before
+the partial folder is renamed into place)."""
+
+
+class _FinishedTasks:
+    """The tasks of a build that have finished (a shot's truth, one camera's video of a shot), recorded in
+    out/TASK_RECORDS when `keep` so that a resumed build skips them. A shot's truth is kept whole (its pickle,
+    renamed into place once written), as the truth store is written from every shot's truth at the end; a video
+    counts as finished by a marker written after the video file was closed. Also the place of the test hook
+    that stops a build as Ctrl-C does after N finished tasks (formats.store.INTERRUPT_AFTER_ENV)."""
+
+    def __init__(self, out: Path, keep: bool):
+        import os
+
+        from soma_cli.formats.store import INTERRUPT_AFTER_ENV
+
+        self.folder = Path(out) / TASK_RECORDS if keep else None
+        self.recorded = 0
+        self.interrupt_after = int(os.environ.get(INTERRUPT_AFTER_ENV) or 0) or None
+        if self.folder is not None:
+            self.folder.mkdir(parents=True, exist_ok=True)
+
+    def count(self) -> int:
+        """Finished tasks on record (a pickle or marker a kill cut short is never renamed into place)."""
+        if self.folder is None:
+            return 0
+        return sum(1 for path in self.folder.iterdir() if path.name.startswith(("truth-", "video-")))
+
+    def shot_truth(self, k: int):
+        """Shot k's `_shot_truth` result if a previous run finished it, else None."""
+        import pickle
+
+        path = None if self.folder is None else self.folder / f"truth-{k:04d}.pickle"
+        if path is None or not path.is_file():
+            return None
+        with open(path, "rb") as file:
+            return pickle.load(file)
+
+    def truth_done(self, k: int, result) -> None:
+        if self.folder is not None:
+            import pickle
+
+            path = self.folder / f"truth-{k:04d}.pickle"
+            tmp = path.with_name(path.name + ".partial")
+            with open(tmp, "wb") as file:
+                pickle.dump(result, file, protocol=pickle.HIGHEST_PROTOCOL)
+            tmp.rename(path)
+        self._finished()
+
+    def video_done(self, index: int) -> bool:
+        return self.folder is not None and (self.folder / f"video-{index:06d}").is_file()
+
+    def video_finished(self, index: int) -> None:
+        if self.folder is not None:
+            (self.folder / f"video-{index:06d}").touch()
+        self._finished()
+
+    def _finished(self) -> None:
+        self.recorded += 1
+        if self.recorded == self.interrupt_after:
+            raise KeyboardInterrupt
+
+
 def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1, render: bool | None = None,
-                  preview: bool = False, minutes: float | None = None) -> dict:
+                  preview: bool = False, minutes: float | None = None, resume: bool = False,
+                  scheduler: str | None = None) -> dict:
     """Make the subject folder `out` (which must not exist yet or be empty). Returns a summary dict.
 
     minutes: instead of the preset's shots, one recording-sized shot "recording" of that many minutes (the
     protocol performed over and over, synthetic.motions.recording_plan), never rendered, its truth and
-    detections written in time chunks (`write_recording`)."""
+    detections written in time chunks (`write_recording`). resume: record each finished shot truth and video
+    in out/TASK_RECORDS and skip those already recorded there (the caller makes sure they come from a run
+    with the same options; not for `minutes` or a chunked preset). scheduler: a Dask scheduler address for the
+    shots' truth and render tasks (runtime.parallel.run_tasks), else `workers` local processes."""
     from soma_cli.body.rotations import matrix_to_rot6d
     from soma_cli.formats import bvh as bvh_format
     from soma_cli.formats.cameras import save_cameras
@@ -358,12 +426,20 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
     # the shots' truths are independent: computed in parallel, then written in shot order
     from soma_cli.runtime.parallel import run_tasks
 
+    finished = _FinishedTasks(out, keep=resume)
+    n_tasks = len(preset.shots) * (1 + (len(rig) if render else 0))
+    if resume and finished.count():
+        log.info(f"{out}: resuming, {finished.count()} of {n_tasks} tasks already done")
     truth_tasks = [(protocol[name].exercise, loads[protocol[name].load], preset.duration_s, seed * 1000 + k,
                     body, tissue, faces, corner_face, corner_bary, rig) for k, name in enumerate(preset.shots)]
-    shot_truths = [None] * len(truth_tasks)
+    shot_truths = [finished.shot_truth(k) for k in range(len(truth_tasks))]
+    pending = [k for k, kept in enumerate(shot_truths) if kept is None]
     with log.progress("synth: shots' motions and truth", total=len(truth_tasks), unit="shots") as advance:
-        for k, result in run_tasks(_shot_truth, truth_tasks, workers=workers):
-            shot_truths[k] = result
+        advance(len(truth_tasks) - len(pending))
+        for j, result in run_tasks(_shot_truth, [truth_tasks[k] for k in pending], workers=workers,
+                                   scheduler=scheduler):
+            shot_truths[pending[j]] = result
+            finished.truth_done(pending[j], result)
             advance()
     for k, name in enumerate(preset.shots):
         shot = protocol[name]
@@ -397,7 +473,8 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
                                    seed=(seed * 1000 + k) * 100, inputs=[out / "cameras.json"])
         if render:
             for c, camera in enumerate(rig):
-                render_tasks.append((shot_dir / "videos" / f"{camera.name}{preset.video_ext}",
+                # absolute: a Dask worker (--scheduler) may run in another working folder
+                render_tasks.append((Path(shot_dir / "videos" / f"{camera.name}{preset.video_ext}").absolute(),
                                      posed, faces, atlas.face_uv, atlas_image, camera, FPS,
                                      preset.blur_sigma_px, preset.noise_sigma, (seed * 1000 + k) * 100 + c))
 
@@ -405,8 +482,12 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
     if render_tasks:
         from soma_cli.runtime.parallel import run_tasks
 
+        pending = [i for i in range(len(render_tasks)) if not finished.video_done(i)]
         with log.progress("synth: rendering videos", total=len(render_tasks), unit="videos") as advance:
-            for _ in run_tasks(_render_shot_camera, render_tasks, workers=workers):
+            advance(len(render_tasks) - len(pending))
+            for j, _ in run_tasks(_render_shot_camera, [render_tasks[i] for i in pending], workers=workers,
+                                  scheduler=scheduler):
+                finished.video_finished(pending[j])
                 advance()
     if preview:
         write_contact_sheet(out / "preview.png", body, faces, atlas, atlas_image, rig, arrays, preset, seed)

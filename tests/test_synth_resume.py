@@ -1,0 +1,72 @@
+"""soma synth --resume: an interrupted synth keeps the shots it finished, and resumed it writes the subject an
+uninterrupted run writes; with other options it starts afresh."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from conftest import run_soma
+from resume_checks import EXIT_INTERRUPTED, assert_same_store, manifest, resumed_tasks
+
+from soma_cli.formats.store import INTERRUPT_AFTER_ENV, open_store
+
+# the tiny preset's two shots (bicep_curls_1 and _2), no videos: the two tasks are the shots' truths
+TINY = ("synth", "--preset", "tiny", "--no-render", "-j", "1")
+
+
+def partial_folder(out):
+    return out.parent / f".{out.name}.partial"
+
+
+def interrupted(args, out, tasks=1):
+    result = run_soma(*args, "-o", out, "--resume", env={INTERRUPT_AFTER_ENV: str(tasks)})
+    assert result.returncode == EXIT_INTERRUPTED, result.stderr
+    assert not out.exists() and partial_folder(out).is_dir(), result.stderr
+    return result
+
+
+def assert_same_subject(a, b) -> None:
+    """subject.json (but its name), the truth store, each shot's motion.bvh and detections store."""
+    one, other = (json.loads((folder / "subject.json").read_text()) for folder in (a, b))
+    assert {k: v for k, v in one.items() if k != "name"} == {k: v for k, v in other.items() if k != "name"}
+    assert_same_store(a / "truth/truth.zarr", b / "truth/truth.zarr", "truth")
+    shots = [shot["name"] for shot in one["shots"]]
+    assert len(shots) == 2
+    for name in shots:
+        assert (a / "shots" / name / "motion.bvh").read_bytes() == (b / "shots" / name / "motion.bvh").read_bytes()
+        assert (a / "truth/motions" / f"{name}.bvh").read_bytes() == (b / "truth/motions" / f"{name}.bvh").read_bytes()
+        detections = [folder / "shots" / name / "detections.zarr" for folder in (a, b)]
+        # (its inputs name the cameras.json of the folder it was made in: the same file name)
+        assert_same_store(*detections, "detections", ignored=("created_by", "inputs"))
+        inputs = [open_store(path, "detections").attrs["inputs"] for path in detections]
+        assert [Path(p).name for p in inputs[0]] == [Path(p).name for p in inputs[1]] == ["cameras.json"]
+    assert not (b / ".soma_tasks").exists()
+
+
+def test_synth_resume_equals_uninterrupted(tmp_path):
+    reference = tmp_path / "reference"
+    expected = manifest(run_soma(*TINY, "-o", reference))
+    out = tmp_path / "resumed"
+    interrupted(TINY, out)
+    # the first shot's truth is on record: a run with another seed does not take it over
+    other = tmp_path / "other"
+    shutil.copytree(partial_folder(out), partial_folder(other))
+    result = run_soma(*TINY, "--seed", "1", "-o", other, "--resume", env={INTERRUPT_AFTER_ENV: "1"})
+    assert result.returncode == EXIT_INTERRUPTED and "resuming, " not in result.stderr, result.stderr
+
+    result = run_soma(*TINY, "-o", out, "--resume")
+    assert resumed_tasks(result) == 1, result.stderr
+    record = manifest(result)
+    assert {k: v for k, v in record.items() if k != "path"} == {k: v for k, v in expected.items() if k != "path"}
+    assert not partial_folder(out).exists()
+    assert_same_subject(reference, out)
+
+
+def test_synth_resume_refuses_chunked_recordings(tmp_path):
+    result = run_soma("synth", "--preset", "tiny", "--minutes", "0.2", "--resume", "-o", tmp_path / "rec")
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--resume" in lines[0] and "--minutes" in lines[0], result.stderr
+    assert not (tmp_path / "rec").exists() and not partial_folder(tmp_path / "rec").exists()
