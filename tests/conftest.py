@@ -105,6 +105,48 @@ def tiny_subject():
     return tiny_subject_folder()[0]
 
 
+def _uses_the_pipeline_run(item) -> bool:
+    return "pipeline_run" in getattr(item, "fixturenames", ())
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The modules with a test that uses the pipeline run go last, each in its own order, so that
+    examples/pipeline.sh (minutes, started by the session's first test: _pipeline_in_background) runs beside
+    the other tests instead of holding the session up where its first user comes."""
+    late = {item.path for item in items if _uses_the_pipeline_run(item)}
+    items[:] = [item for item in items if item.path not in late] + [item for item in items if item.path in late]
+
+
+_background: dict = {}  # the pipeline run started by _pipeline_in_background: process, work folder, logs
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _pipeline_in_background(request, tmp_path_factory):
+    """Start examples/pipeline.sh on the tiny subject when a test of the session will use the pipeline run
+    (pipeline_run waits for it); stopped at the end of the session if it is still running."""
+    if os.environ.get("SOMA_TEST_PIPELINE_WORK") or not any(map(_uses_the_pipeline_run, request.session.items)):
+        yield
+        return
+    try:
+        tiny_subject = request.getfixturevalue("tiny_subject")
+    except Exception:  # noqa: BLE001 - reported by the tests that use the subject, not by every test
+        yield
+        return
+    env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+    work = tmp_path_factory.mktemp("pipeline") / "work"
+    logs = [work.parent / f"pipeline.{name}" for name in ("stdout", "stderr")]
+    with open(logs[0], "w") as stdout, open(logs[1], "w") as stderr:
+        process = subprocess.Popen(["bash", str(REPO / "examples/pipeline.sh"), "tiny", str(work)], env=env,
+                                   stdout=stdout, stderr=stderr, start_new_session=True)
+    _background.update(process=process, work=work, logs=logs)
+    yield
+    if process.poll() is None:
+        import signal
+
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+
+
 @pytest.fixture(scope="session")
 def pipeline_run(tiny_subject, tmp_path_factory):
     """examples/pipeline.sh on the tiny subject, once per test session (test_pipeline, test_api and the tests
@@ -115,12 +157,18 @@ def pipeline_run(tiny_subject, tmp_path_factory):
         work = Path(reuse)
         logs = [(work.parent / f"pipeline.{name}").read_text() for name in ("stdout", "stderr")]
         return work, subprocess.CompletedProcess(["bash", "examples/pipeline.sh", "tiny", str(work)], 0, *logs)
-    env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject),
-           "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
-    work = tmp_path_factory.mktemp("pipeline") / "work"
-    r = subprocess.run(["bash", str(REPO / "examples/pipeline.sh"), "tiny", str(work)], env=env,
-                       capture_output=True, text=True, timeout=1800)
+    if not _background:  # not started beside the tests (requested through getfixturevalue): run it now
+        env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject),
+               "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+        work = tmp_path_factory.mktemp("pipeline") / "work"
+        r = subprocess.run(["bash", str(REPO / "examples/pipeline.sh"), "tiny", str(work)], env=env,
+                           capture_output=True, text=True, timeout=1800)
+        assert r.returncode == 0, r.stderr[-3000:]
+        for name in ("stdout", "stderr"):
+            (work.parent / f"pipeline.{name}").write_text(getattr(r, name))
+        return work, r
+    process, work = _background["process"], _background["work"]
+    code = process.wait(timeout=1800)
+    r = subprocess.CompletedProcess(process.args, code, *(log.read_text() for log in _background["logs"]))
     assert r.returncode == 0, r.stderr[-3000:]
-    for name in ("stdout", "stderr"):
-        (work.parent / f"pipeline.{name}").write_text(getattr(r, name))
     return work, r
