@@ -70,3 +70,27 @@ def test_synth_resume_refuses_chunked_recordings(tmp_path):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "--resume" in lines[0] and "--minutes" in lines[0], result.stderr
     assert not (tmp_path / "rec").exists() and not partial_folder(tmp_path / "rec").exists()
+
+
+def test_synth_scheduler_and_resumed_videos(tiny_subject, tmp_path):
+    """The tiny subject's first shot alone, its truth and first two videos made on a Dask cluster before the
+    run is stopped, the other four videos by a resumed local run: the same motion and videos (byte for byte)
+    as the session's tiny subject, whose first shot is made from the same seed."""
+    from dask.distributed import LocalCluster
+
+    args = ("synth", "--preset", "tiny", "--shots", "bicep_curls_1")
+    out = tmp_path / "one-shot"
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        result = run_soma(*args, "--scheduler", cluster.scheduler_address, "-o", out, "--resume",
+                          env={INTERRUPT_AFTER_ENV: "3"})
+    assert result.returncode == EXIT_INTERRUPTED, result.stderr
+    assert len(list((partial_folder(out) / ".soma_tasks").glob("video-*"))) == 2
+    result = run_soma(*args, "-j", "1", "-o", out, "--resume")
+    assert resumed_tasks(result) == 3, result.stderr
+    assert "of 7 tasks" in result.stderr
+    shot, reference = out / "shots/bicep_curls_1", tiny_subject / "shots/bicep_curls_1"
+    assert shot.joinpath("motion.bvh").read_bytes() == reference.joinpath("motion.bvh").read_bytes()
+    videos = sorted(path.name for path in (reference / "videos").glob("*.avi"))
+    assert len(videos) == 6 and sorted(path.name for path in (shot / "videos").iterdir()) == videos
+    for name in videos:
+        assert (shot / "videos" / name).read_bytes() == (reference / "videos" / name).read_bytes(), name
