@@ -73,15 +73,17 @@ def test_synth_resume_refuses_chunked_recordings(tmp_path):
 
 
 def test_synth_scheduler_and_resumed_videos(tiny_subject, tmp_path):
-    """The tiny subject's first shot alone, its truth and first two videos made on a Dask cluster before the
-    run is stopped, the other four videos by a resumed local run: the same motion and videos (byte for byte)
-    as the session's tiny subject, whose first shot is made from the same seed."""
+    """The tiny subject's first shot alone, its truth and first two videos made on a Dask cluster (videos
+    rendered in tasks of 50 frames: 50, 50 and 25 of the 125) before the run is stopped, the other four videos
+    by a resumed local run (a task per video): the same motion and videos (byte for byte) as the session's
+    tiny subject, whose first shot is made from the same seed."""
     from dask.distributed import LocalCluster
 
     args = ("synth", "--preset", "tiny", "--shots", "bicep_curls_1")
     out = tmp_path / "one-shot"
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        result = run_soma(*args, "--scheduler", cluster.scheduler_address, "-o", out, "--resume",
+        result = run_soma(*args, "--scheduler", cluster.scheduler_address, "--task-frames", "50", "-o", out,
+                          "--resume",
                           env={INTERRUPT_AFTER_ENV: "3"})
     assert result.returncode == EXIT_INTERRUPTED, result.stderr
     assert len(list((partial_folder(out) / ".soma_tasks").glob("video-*"))) == 2

@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 
 from soma_cli.commands.options import (force_option, out_option, resume_option, scheduler_option, seed_option,
-                                       workers_option)
+                                       task_frames_option, workers_option)
 from soma_cli.pipeline.synth import DEFAULT_CALIBRATION_FRAMES, DEFAULT_PRESET, DEFAULT_SEED
 
 
@@ -36,6 +36,10 @@ def synth(
         "--resume): the shots' truths and videos it finished are not made again and the subject is the same "
         "as an uninterrupted run's; with other options the run starts afresh. Not for --minutes or the paper "
         "preset (written in time chunks)."),
+    task_frames: Optional[int] = task_frames_option(
+        "Frames of one camera per rendering task (a video is written once all its frames are back: they wait "
+        "in this process). Default: a task is one camera's whole shot, which writes its video. The videos do "
+        "not change."),
     no_render: bool = typer.Option(False, "--no-render", help="Write everything but the videos."),
     preview: bool = typer.Option(False, "--preview", help="Also write preview.png, a contact sheet of every camera."),
     vertices: Optional[int] = typer.Option(
@@ -110,4 +114,4 @@ def synth(
     emit(**synth_subject(out, preset=preset, seed=seed, workers=workers, no_render=no_render, preview=preview,
                          vertices=vertices, shots=shots, duration=duration, minutes=minutes, force=force,
                          calibration=calibration, calibration_frames=calibration_frames, resume=resume,
-                         scheduler=scheduler))
+                         scheduler=scheduler, task_frames=task_frames))

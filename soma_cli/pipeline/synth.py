@@ -23,7 +23,7 @@ def synth(out: Path, *, preset: str = DEFAULT_PRESET, seed: int = DEFAULT_SEED, 
           no_render: bool = False, preview: bool = False, vertices: int | None = None, shots: str | None = None,
           duration: float | None = None, minutes: float | None = None, force: bool = False,
           calibration: bool = False, calibration_frames: int = DEFAULT_CALIBRATION_FRAMES, resume: bool = False,
-          scheduler: str | None = None) -> dict:
+          scheduler: str | None = None, task_frames: int | None = None) -> dict:
     """Build the synthetic subject folder `out` (see `soma synth --help` for what it holds) -> the manifest
     record {"kind": "subject", "path", "preset", "seed", "shots", and the subject's counts}.
 
@@ -38,6 +38,7 @@ def synth(out: Path, *, preset: str = DEFAULT_PRESET, seed: int = DEFAULT_SEED, 
     while running with resume, and skip its finished shot truths and videos (the subject is the same as an
     uninterrupted run's); with other options the run starts afresh. scheduler: a Dask scheduler address for
     the shots' truth and render tasks (runtime.parallel.scheduler_address), instead of `workers` processes.
+    task_frames: frames of one camera per render task (None: a camera's whole shot); the videos do not change.
     """
     from soma_cli.runtime.parallel import default_workers, scheduler_address
     from soma_cli.synthetic.subject import TASK_RECORDS, build_subject, presets
@@ -102,7 +103,7 @@ def synth(out: Path, *, preset: str = DEFAULT_PRESET, seed: int = DEFAULT_SEED, 
     try:
         meta = build_subject(partial, chosen, seed=seed, workers=workers or default_workers(), render=render,
                              preview=preview, minutes=minutes, resume=resume,
-                             scheduler=scheduler_address(scheduler))
+                             scheduler=scheduler_address(scheduler), task_frames=task_frames)
         if calibration:
             from soma_cli.synthetic.calibration_shot import add_calibration_shot
 

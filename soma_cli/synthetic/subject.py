@@ -250,6 +250,46 @@ def _render_shot_camera(task) -> tuple[str, int]:
     return str(path), n
 
 
+def _render_frames(task) -> np.ndarray:
+    """Worker: render frames start.. of one shot from one camera (`posed` holds just those frames) -> (T, H, W, 3)
+    uint8, the frames `_render_shot_camera` writes at those places (the same noise seeds)."""
+    import cv2
+
+    from soma_cli.render.raster import atlas_pyramid, degrade, render_textured
+
+    cv2.setNumThreads(1)
+    (posed, faces, corner_uv, atlas_image, camera, blur, noise, seed, start) = task
+    pyramid = atlas_pyramid(atlas_image)
+    return np.stack([degrade(render_textured(posed[t], faces, corner_uv, pyramid, camera, cull_back_faces=True),
+                             blur_sigma_px=blur, noise_sigma=noise, seed=seed + start + t) for t in range(len(posed))])
+
+
+def _render_in_frame_tasks(render_tasks, pending, task_frames, finished, advance, *, workers, scheduler) -> None:
+    """Render the videos `pending` (indices into render_tasks) in tasks of `task_frames` frames of one camera;
+    a video is written once all its frames came back (they wait in this process until then)."""
+    from soma_cli.formats.video import write_video
+    from soma_cli.runtime.parallel import run_tasks
+
+    parts, tasks = [], []
+    for i in pending:
+        (path, posed, faces, corner_uv, atlas_image, camera, fps, blur, noise, seed) = render_tasks[i]
+        for start in range(0, len(posed), task_frames):
+            parts.append((i, start))
+            tasks.append((posed[start:start + task_frames], faces, corner_uv, atlas_image, camera, blur, noise,
+                          seed, start))
+    waiting = {i: {} for i in pending}
+    expected = {i: -(-len(render_tasks[i][1]) // task_frames) for i in pending}
+    for j, frames in run_tasks(_render_frames, tasks, workers=workers, scheduler=scheduler):
+        i, start = parts[j]
+        waiting[i][start] = frames
+        if len(waiting[i]) == expected[i]:
+            segments = waiting.pop(i)
+            write_video(render_tasks[i][0], (frame for start in sorted(segments) for frame in segments[start]),
+                        render_tasks[i][6])
+            finished.video_finished(i)
+            advance()
+
+
 TASK_RECORDS = ".soma_tasks"
 """The folder of a partial subject folder that records its finished tasks (soma synth --resume; removed before
 the partial folder is renamed into place)."""
@@ -316,7 +356,7 @@ class _FinishedTasks:
 
 def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1, render: bool | None = None,
                   preview: bool = False, minutes: float | None = None, resume: bool = False,
-                  scheduler: str | None = None) -> dict:
+                  scheduler: str | None = None, task_frames: int | None = None) -> dict:
     """Make the subject folder `out` (which must not exist yet or be empty). Returns a summary dict.
 
     minutes: instead of the preset's shots, one recording-sized shot "recording" of that many minutes (the
@@ -324,7 +364,8 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
     detections written in time chunks (`write_recording`). resume: record each finished shot truth and video
     in out/TASK_RECORDS and skip those already recorded there (the caller makes sure they come from a run
     with the same options; not for `minutes` or a chunked preset). scheduler: a Dask scheduler address for the
-    shots' truth and render tasks (runtime.parallel.run_tasks), else `workers` local processes."""
+    shots' truth and render tasks (runtime.parallel.run_tasks), else `workers` local processes. task_frames:
+    a render task is that many frames of one camera (None: all its frames, the task writing the video)."""
     from soma_cli.body.rotations import matrix_to_rot6d
     from soma_cli.formats import bvh as bvh_format
     from soma_cli.formats.cameras import save_cameras
@@ -485,6 +526,10 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
         pending = [i for i in range(len(render_tasks)) if not finished.video_done(i)]
         with log.progress("synth: rendering videos", total=len(render_tasks), unit="videos") as advance:
             advance(len(render_tasks) - len(pending))
+            if task_frames:
+                _render_in_frame_tasks(render_tasks, pending, task_frames, finished, advance, workers=workers,
+                                       scheduler=scheduler)
+                pending = []
             for j, _ in run_tasks(_render_shot_camera, [render_tasks[i] for i in pending], workers=workers,
                                   scheduler=scheduler):
                 finished.video_finished(pending[j])
