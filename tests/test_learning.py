@@ -63,6 +63,26 @@ def test_basis_takes_its_control_values_and_keeps_anchors_at_zero():
     assert abs(matrix[anchors]).sum() == 0  # the anchors keep the LBS motion
 
 
+def test_default_reach_is_four_marker_spacings_at_most_a_quarter_metre():
+    def brute(points):
+        d = np.linalg.norm(points[:, None] - points[None], axis=-1)
+        np.fill_diagonal(d, np.inf)
+        return min(basis.REACH_M, basis.REACH_SPACINGS * np.median(d.min(axis=1)))
+
+    sparse, dense = markered_limb(40, seed=1), markered_limb(600, seed=1)
+    points = {name: basis.landmark_positions(c["skin"], c["faces"], c["marker_face"], c["marker_bary"])
+              for name, c in (("sparse", sparse), ("dense", dense))}
+    reach_sparse = basis.default_reach(sparse, np.arange(40))
+    reach_dense = basis.default_reach(dense, np.arange(600))
+    assert reach_dense == pytest.approx(brute(points["dense"]), rel=1e-9)
+    assert reach_dense < reach_sparse <= basis.REACH_M
+    # a suit's landmarks are its markers' corners, four to a marker: the spacing is the markers' centres'
+    dense["suit_markers"] = np.zeros((150, 2), np.int32)
+    centres = points["dense"].reshape(150, 4, 3).mean(axis=1)
+    assert basis.default_reach(dense, np.arange(600)) == pytest.approx(brute(centres), rel=1e-9)
+    assert basis.default_reach(dense, np.arange(4)) == basis.REACH_M  # one marker: no spacing to measure
+
+
 def test_distance_along_the_surface_of_a_tube():
     canonical = markered_limb()
     skin, faces = canonical["skin"], canonical["faces"]

@@ -12,7 +12,7 @@ import typer
 
 from soma_cli.commands.options import (bind_option, device_option, force_option, out_option, resume_option,
                                        seed_option, threads_option)
-from soma_cli.model.basis import REACH_M
+from soma_cli.model.basis import REACH_M, REACH_SPACINGS
 from soma_cli.model.schedule import DEFAULT_LR as PLATEAU_LR
 from soma_cli.model.schedule import MAGNITUDE_SKIN, PAPER_LR, PRIOR_FRAMES
 from soma_cli.model.weights import PAPER_WEIGHTS
@@ -87,10 +87,11 @@ def train(
         help="mlp and unet: add a linear map of the pose to each network's output and start it from the "
              "closed-form linear fit (--arch linear), so that the network learns what the linear pose "
              "correctives miss; --no-linear-start is the paper's network alone, from zero."),
-    field_reach: float = typer.Option(
-        REACH_M, "--field-reach", metavar="METRES", min=0.0,
+    field_reach: Optional[float] = typer.Option(
+        None, "--field-reach", metavar="METRES", min=0.0, show_default=False,
         help="Vertices farther than this along the surface from every training landmark keep the LBS motion "
-             "(the output basis's anchors)."),
+             f"(the output basis's anchors). Default: {REACH_SPACINGS:g} marker spacings (the median distance "
+             f"between neighbouring bound markers), at most {REACH_M:g} m."),
     clip: float = typer.Option(CLIP, "--clip", metavar="NORM", min=0.0,
                                help="Global gradient-norm clip (the paper's 1.0; 0 = none)."),
     seed: int = seed_option(0, "Seed of the initial weights, shuffling and dropout."),

@@ -23,7 +23,12 @@ Choices, each a parameter of `output_basis`:
   order) so that no two are closer than `spacing` (2 cm): a suit denser than that adds data, not unknowns.
 - Regions without markers (hands, feet, head on the demo suit): vertices farther than `reach` (along mesh
   edges) from every control are anchors held at 0, so those regions keep the LBS motion, and the field
-  decays smoothly from the last markers to them instead of being extrapolated.
+  decays smoothly from the last markers to them instead of being extrapolated. Its default
+  (`default_reach`) is REACH_SPACINGS marker spacings (the median distance from a bound marker to the
+  nearest other one), at most REACH_M: a gap of four of the suit's pitches is not suit. The demo suit's
+  pitch is 8.4 cm (so 0.25 m, chosen on it: benchmarks/results/learning.md); the paper preset's 2.0 cm
+  gives 8 cm, where 0.25 m anchored nothing and the closed-form field on the bare hands, feet and face was
+  5.3 times predicting none (1.00 at 8 cm; benchmarks/results/synth_paper.md).
 - Sparsity: entries below `tolerance` (1e-4 of a control's value) are dropped, which keeps B local and its
   product cheap (B is applied as a sparse matrix).
 """
@@ -34,6 +39,8 @@ import numpy as np
 
 SPACING_M = 0.02
 REACH_M = 0.25
+REACH_SPACINGS = 4.0
+CORNERS_PER_MARKER = 4  # landmarks of a suit marker (its corners), consecutive in landmark order
 TOLERANCE = 1e-4
 
 
@@ -156,6 +163,28 @@ def smooth_basis(vertices: np.ndarray, faces: np.ndarray, constraints, anchors: 
     basis = np.zeros((n, k))
     basis[free] = solution[:len(free)]
     return basis
+
+
+def default_reach(canonical: dict, landmarks: np.ndarray) -> float:
+    """REACH_SPACINGS times the median distance (m) from each marker of `landmarks` (its corners' mean on the
+    bind skin) to the nearest other one, at most REACH_M; REACH_M with fewer than two markers. canonical:
+    skin, faces, marker_face, marker_bary (and suit_markers: landmarks come CORNERS_PER_MARKER to a marker
+    when it holds L / 4 markers; otherwise each landmark is its own marker)."""
+    from scipy.spatial import cKDTree
+
+    points = landmark_positions(canonical["skin"], canonical["faces"], canonical["marker_face"],
+                                canonical["marker_bary"])
+    n_landmarks = len(points)
+    per_marker = CORNERS_PER_MARKER if ("suit_markers" in canonical
+                                        and len(canonical["suit_markers"]) * CORNERS_PER_MARKER == n_landmarks) else 1
+    landmarks = np.asarray(landmarks, np.int64)
+    markers = np.unique(landmarks // per_marker)
+    centres = np.array([np.nanmean(points[m * per_marker:(m + 1) * per_marker], axis=0) for m in markers])
+    centres = centres[np.isfinite(centres).all(axis=1)] if len(centres) else centres
+    if len(centres) < 2:
+        return REACH_M
+    distance, _ = cKDTree(centres).query(centres, k=2)
+    return float(min(REACH_M, REACH_SPACINGS * np.median(distance[:, 1])))
 
 
 def output_basis(canonical: dict, landmarks: np.ndarray, spacing: float = SPACING_M, reach: float = REACH_M,

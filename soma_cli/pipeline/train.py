@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import List, Optional
 
 from soma_cli.errors import InputError
-from soma_cli.model.basis import REACH_M
 from soma_cli.model.schedule import DEFAULT_LR as PLATEAU_LR
 from soma_cli.model.schedule import MAGNITUDE_SKIN, PAPER_LR, PAPER_SCHEDULE, PRIOR_FRAMES, Schedule
 from soma_cli.runtime import log
@@ -35,7 +34,7 @@ def train(residuals: List[Path], canonical: Path, out: Path, *, architecture: st
           weights: Optional[dict] = None, ablate: Optional[List[str]] = None, schedule_name: str | None = None,
           steps: int = training_defaults.max_steps, epochs: int | None = None, batch_size: int = BATCH_SIZE,
           lr: float | None = None, prior_frames: int = PRIOR_FRAMES, holdout_markers: float = 0.0,
-          linear_start: bool = True, field_reach: float = REACH_M, clip: float = CLIP, seed: int = 0,
+          linear_start: bool = True, field_reach: float | None = None, clip: float = CLIP, seed: int = 0,
           device: str = DEFAULT_DEVICE, validation: Optional[List[Path]] = None, threads: int = DEFAULT_THREADS,
           force: bool = False, resume: bool = False) -> dict:
     """Train a model on `residuals` (residuals stores made with the canonical store `canonical`) into the model
@@ -113,6 +112,10 @@ def train(residuals: List[Path], canonical: Path, out: Path, *, architecture: st
 
     torch.set_num_threads(threads)
     weights = switch_off(LossWeights(**dict({"magnitude_skin": MAGNITUDE_SKIN}, **(weights or {}))), ablation)
+    if field_reach is None:
+        from soma_cli.model.basis import default_reach
+
+        field_reach = default_reach(canonical, landmarks)
     model, config, anchors = training.new_model(canonical, joint_names, architecture=architecture, weights=weights,
                                                 ablation=ablation, landmarks=landmarks, reach=field_reach, seed=seed,
                                                 linear_path=linear_start)
