@@ -24,6 +24,11 @@ DATA = Path(__file__).resolve().parent / "data"
 pytest_plugins = ["conftest_reliability"]  # prints the reliability table (tests/reliability.py)
 
 os.environ.setdefault("SOMA_NO_PROGRESS", "1")
+SESSION_ENV = dict(os.environ)
+"""The environment at the session's start, before in-process stages change it (runtime.parallel.limit_threads
+sets OPENBLAS_NUM_THREADS=1 and the like): the main job's runs that are compared bit for bit (the CLI's
+pipeline_run and test_api's Python run) both start from it, because BLAS on one thread or two rounds the
+closed-form fit's last bits differently (measured: 2e-7 m in the linear weights)."""
 
 
 def run_soma(*args, input=None, cwd=None, env=None, timeout=600):
@@ -132,7 +137,8 @@ def _pipeline_in_background(request, tmp_path_factory):
     except Exception:  # noqa: BLE001 - reported by the tests that use the subject, not by every test
         yield
         return
-    env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+    env = {**SESSION_ENV, "SOMA_SUBJECT": str(tiny_subject),
+           "PATH": f"{Path(sys.executable).parent}:{SESSION_ENV['PATH']}"}
     work = tmp_path_factory.mktemp("pipeline") / "work"
     logs = [work.parent / f"pipeline.{name}" for name in ("stdout", "stderr")]
     with open(logs[0], "w") as stdout, open(logs[1], "w") as stderr:
@@ -158,8 +164,8 @@ def pipeline_run(tiny_subject, tmp_path_factory):
         logs = [(work.parent / f"pipeline.{name}").read_text() for name in ("stdout", "stderr")]
         return work, subprocess.CompletedProcess(["bash", "examples/pipeline.sh", "tiny", str(work)], 0, *logs)
     if not _background:  # not started beside the tests (requested through getfixturevalue): run it now
-        env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject),
-               "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+        env = {**SESSION_ENV, "SOMA_SUBJECT": str(tiny_subject),
+               "PATH": f"{Path(sys.executable).parent}:{SESSION_ENV['PATH']}"}
         work = tmp_path_factory.mktemp("pipeline") / "work"
         r = subprocess.run(["bash", str(REPO / "examples/pipeline.sh"), "tiny", str(work)], env=env,
                            capture_output=True, text=True, timeout=1800)

@@ -2,7 +2,6 @@
 
 import inspect
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO
+from conftest import REPO, SESSION_ENV
 
 
 def test_import_is_light_and_every_exported_name_resolves():
@@ -81,7 +80,7 @@ def test_the_main_job_from_python_writes_the_clis_stores(tiny_subject, pipeline_
     closed-form linear model, and the same evaluation rows."""
     cli = pipeline_run[0]
     api = tmp_path / "api"
-    env = {**os.environ, "SOMA_SUBJECT": str(tiny_subject), "SOMA_MODELS": "linear"}
+    env = {**SESSION_ENV, "SOMA_SUBJECT": str(tiny_subject), "SOMA_MODELS": "linear"}  # as pipeline_run's
     r = subprocess.run([sys.executable, str(REPO / "examples/api_pipeline.py"), "tiny", str(api)], env=env,
                        capture_output=True, text=True, timeout=1800)
     assert r.returncode == 0, r.stderr[-3000:]
