@@ -206,6 +206,75 @@ def marker_view_geometry(landmarks: np.ndarray, rig) -> tuple[np.ndarray, np.nda
     return edges.transpose(1, 0, 2).astype(np.float32), angle.transpose(1, 0, 2).astype(np.float32)
 
 
+def _plain_tree(value, arrays: dict, path: str):
+    """A shot's truth as JSON-able structure with its arrays set aside (no pickle: nothing a file could make
+    run): arrays, dicts, tuples, lists, scalars and soma_cli dataclasses."""
+    import dataclasses
+
+    if isinstance(value, np.ndarray):
+        arrays[path] = value
+        return {"array": path}
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        kind = type(value)
+        return {"dataclass": f"{kind.__module__}:{kind.__qualname__}",
+                "fields": {f.name: _plain_tree(getattr(value, f.name), arrays, f"{path}.{f.name}")
+                           for f in dataclasses.fields(value)}}
+    if isinstance(value, dict):
+        return {"dict": [[key, _plain_tree(item, arrays, f"{path}.{key}")] for key, item in value.items()]}
+    if isinstance(value, (tuple, list)):
+        return {"tuple" if isinstance(value, tuple) else "list":
+                [_plain_tree(item, arrays, f"{path}.{i}") for i, item in enumerate(value)]}
+    if isinstance(value, np.generic):
+        return {"scalar": value.item()}
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return {"scalar": value}
+    raise TypeError(f"cannot keep a {type(value).__name__} for --resume")
+
+
+def _from_plain_tree(node, arrays):
+    import dataclasses
+    import importlib
+
+    if "array" in node:
+        return arrays[node["array"]]
+    if "dataclass" in node:
+        module, _, name = node["dataclass"].partition(":")
+        if not module.startswith("soma_cli."):
+            raise ValueError(f"not a soma dataclass: {node['dataclass']}")
+        kind = getattr(importlib.import_module(module), name)
+        if not dataclasses.is_dataclass(kind):
+            raise ValueError(f"not a dataclass: {node['dataclass']}")
+        return kind(**{key: _from_plain_tree(item, arrays) for key, item in node["fields"].items()})
+    if "dict" in node:
+        return {key: _from_plain_tree(item, arrays) for key, item in node["dict"]}
+    if "tuple" in node:
+        return tuple(_from_plain_tree(item, arrays) for item in node["tuple"])
+    if "list" in node:
+        return [_from_plain_tree(item, arrays) for item in node["list"]]
+    return node["scalar"]
+
+
+def _write_plain(path: Path, value) -> None:
+    """`value` (`_plain_tree`) into one .npz: its arrays and, as a JSON string, its structure."""
+    import json
+
+    arrays: dict = {}
+    tree = _plain_tree(value, arrays, "v")
+    names = {key: f"a{i}" for i, key in enumerate(arrays)}
+    with open(path, "wb") as file:
+        np.savez(file, __tree__=np.array(json.dumps({"tree": tree, "names": names})),
+                 **{names[key]: array for key, array in arrays.items()})
+
+
+def _read_plain(path: Path):
+    import json
+
+    with np.load(path) as data:  # numpy refuses pickled objects by default
+        header = json.loads(str(data["__tree__"]))
+        arrays = {key: data[name] for key, name in header["names"].items()}
+    return _from_plain_tree(header["tree"], arrays)
+
+
 def _shot_truth(task):
     """Worker: one shot's true motion, its mocap version and `pose_truth` (module docstring, steps 4-7) ->
     (ExerciseMotion, (seen rotations, seen root), pose_truth's dict). The posed skin, landmarks, residuals and
@@ -297,7 +366,7 @@ the partial folder is renamed into place)."""
 
 class _FinishedTasks:
     """The tasks of a build that have finished (a shot's truth, one camera's video of a shot), recorded in
-    out/TASK_RECORDS when `keep` so that a resumed build skips them. A shot's truth is kept whole (its pickle,
+    out/TASK_RECORDS when `keep` so that a resumed build skips them. A shot's truth is kept whole (its .npz,
     renamed into place once written), as the truth store is written from every shot's truth at the end; a video
     counts as finished by a marker written after the video file was closed. Also the place of the test hook
     that stops a build as Ctrl-C does after N finished tasks (formats.store.INTERRUPT_AFTER_ENV)."""
@@ -314,29 +383,23 @@ class _FinishedTasks:
             self.folder.mkdir(parents=True, exist_ok=True)
 
     def count(self) -> int:
-        """Finished tasks on record (a pickle or marker a kill cut short is never renamed into place)."""
+        """Finished tasks on record (a file or marker a kill cut short is never renamed into place)."""
         if self.folder is None:
             return 0
         return sum(1 for path in self.folder.iterdir() if path.name.startswith(("truth-", "video-")))
 
     def shot_truth(self, k: int):
         """Shot k's `_shot_truth` result if a previous run finished it, else None."""
-        import pickle
-
-        path = None if self.folder is None else self.folder / f"truth-{k:04d}.pickle"
+        path = None if self.folder is None else self.folder / f"truth-{k:04d}.npz"
         if path is None or not path.is_file():
             return None
-        with open(path, "rb") as file:
-            return pickle.load(file)
+        return _read_plain(path)
 
     def truth_done(self, k: int, result) -> None:
         if self.folder is not None:
-            import pickle
-
-            path = self.folder / f"truth-{k:04d}.pickle"
+            path = self.folder / f"truth-{k:04d}.npz"
             tmp = path.with_name(path.name + ".partial")
-            with open(tmp, "wb") as file:
-                pickle.dump(result, file, protocol=pickle.HIGHEST_PROTOCOL)
+            _write_plain(tmp, result)
             tmp.rename(path)
         self._finished()
 
