@@ -33,7 +33,6 @@ def main():
     from soma_cli.formats.residual_source import canonical_arrays
     from soma_cli.formats.store import open_store
     from soma_cli.model import linear_fit
-    from soma_cli.model.losses import marker_interpolation
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("work", type=Path)
@@ -43,12 +42,8 @@ def main():
     lines = {split: [work.parent / p if not Path(p).is_absolute() and not Path(p).exists() else Path(p)
                      for p in (work / f"{split}.shots").read_text().split()] for split in ("train", "test")}
     canonical = canonical_arrays(open_store(work / "canonical.zarr", "canonical"))
-    marker_face = np.asarray(canonical["marker_face"], np.int64)
-    bound = np.flatnonzero(marker_face >= 0)
-    bary = np.where((marker_face >= 0)[:, None], np.nan_to_num(canonical["marker_bary"].astype(np.float64)), 0)
-    faces = np.asarray(canonical["faces"], np.int64)
-    interpolation = marker_interpolation(faces[np.maximum(marker_face, 0)], bary, len(canonical["skin"])).csr
-    weights = interpolation @ canonical["skin_weights"].astype(np.float64)
+    bound = np.flatnonzero(np.asarray(canonical["marker_face"], np.int64) >= 0)
+    _, weights = linear_fit.landmark_skin_weights(canonical, len(canonical["skin"]))
     train = read(lines["train"])
     tests = {p.name.split(".")[0]: read([p]) for p in lines["test"]}
     truth = None

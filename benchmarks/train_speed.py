@@ -42,7 +42,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from infer_speed import body_template, squats_pose  # noqa: E402 - the benchmark's sibling
 
-from soma_cli.model.schedule import MAGNITUDE_SKIN, PRIOR_FRAMES  # noqa: E402 - soma train's defaults
+from soma_cli.model.schedule import PRIOR_FRAMES  # noqa: E402 - soma train's defaults
+from soma_cli.model.weights import SOMA_WEIGHTS  # noqa: E402
 
 SIZES = {"full": (None, 2310), "demo": (6000, 110)}  # name -> (vertices (None: full), markers), soma synth presets
 RESIDUAL_MM = 5.0
@@ -155,10 +156,9 @@ def train_loop_rate(template: dict, data, batch_size: int, steps: int) -> tuple[
     """soma train's loop (training.train, one epoch of steps + 1 batches) -> (best wall seconds per timed
     batch, its CPU seconds, wall seconds to build the objective and run the first batch)."""
     from soma_cli.formats.store import SCHEMAS
-    from soma_cli.model.losses import LossWeights
     from soma_cli.model.training import InMemoryResiduals, train
 
-    model, _, config = new_model(template, LossWeights(magnitude_skin=MAGNITUDE_SKIN))
+    model, _, config = new_model(template, SOMA_WEIGHTS)
     arrays = {k: v for k, v in template.items() if k in SCHEMAS["canonical"].arrays}
     n = (steps + 1) * batch_size
     features, delta, mask, transforms = data
@@ -211,7 +211,7 @@ def main() -> None:
         best = min(plain, key=lambda t: t["step"])
         rows.append((label, "networks only", best["step"], best["cpu"]))
         for name, weights, prior_frames in (
-                ("E_total (soma train)", LossWeights(magnitude_skin=MAGNITUDE_SKIN), PRIOR_FRAMES),
+                ("E_total (soma train)", SOMA_WEIGHTS, PRIOR_FRAMES),
                 ("E_total (all energies)", LossWeights(), None),
                 ("E_total, --ablate physics", ablate(LossWeights(), "physics"), None)):
             started = time.perf_counter()

@@ -251,7 +251,7 @@ def test_mlp_and_linear_with_ablation_validation_and_stdin_inputs(data):
     assert config["architecture"] == "mlp" and config["ablation"] == "physics"
     weights = config["loss_weights"]
     assert weights["vol_muscle"] == weights["stretch_skin"] == weights["bi_muscle"] == 0.0
-    assert weights["smooth_skin"] == 200.0 and weights["data"] == 50.0 and weights["tang_skin"] == 0.1
+    assert weights["smooth_skin"] == 200.0 and weights["data"] == 5000.0 and weights["tang_skin"] == 0.1
     # the linear model is fitted in closed form: no steps, its ridge weight chosen on every fifth block of frames
     assert linear["steps"] == 0 and linear["converged"] is True and linear["loss"] == {}
     assert 0 < linear["validation_marker_error_mm"] < 20

@@ -14,17 +14,18 @@ from soma_cli.commands.options import (bind_option, device_option, force_option,
                                        seed_option, threads_option)
 from soma_cli.model.basis import REACH_M, REACH_SPACINGS
 from soma_cli.model.schedule import DEFAULT_LR as PLATEAU_LR
-from soma_cli.model.schedule import MAGNITUDE_SKIN, PAPER_LR, PRIOR_FRAMES
-from soma_cli.model.weights import PAPER_WEIGHTS
+from soma_cli.model.schedule import PAPER_LR, PRIOR_FRAMES, RECOMBINE_FRACTION
+from soma_cli.model.weights import PAPER_WEIGHTS, SOMA_WEIGHTS
 from soma_cli.pipeline.train import ARCHITECTURE, BATCH_SIZE, CLIP, DEFAULT_THREADS, training_defaults
 
 
 def _weight(name: str, what: str, flag: str | None = None):
-    """The option `flag` (default --NAME, underscores as dashes) of LossWeights field `name`, its default the
-    paper's."""
-    default = getattr(PAPER_WEIGHTS, name)
+    """The option `flag` (default --NAME, underscores as dashes) of LossWeights field `name`, its default soma
+    train's (SOMA_WEIGHTS), the paper's named where they differ."""
+    default, paper = getattr(SOMA_WEIGHTS, name), getattr(PAPER_WEIGHTS, name)
+    source = f"the paper's {paper:g}" if default == paper else f"{default:g}; the paper's {paper:g}"
     return typer.Option(default, flag or "--" + name.replace("_", "-"), metavar="W", min=0.0,
-                        help=f"Weight of {what} (the paper's {default:g}).")
+                        help=f"Weight of {what} ({source}).")
 
 
 def train(
@@ -54,7 +55,7 @@ def train(
              "volume), vector (smoothness, tangential), bi-stretch, vol. Repeatable when the groups together "
              "are one of these (e.g. --ablate bi-stretch --ablate vol is physics)."),
     magnitude_skin: float = typer.Option(
-        MAGNITUDE_SKIN, "--magnitude-skin", metavar="W", min=0.0,
+        SOMA_WEIGHTS.magnitude_skin, "--magnitude-skin", metavar="W", min=0.0,
         help="Weight of E_mag, the size of D_res (not one of the paper's energies; 0 is the paper's objective): "
              "how strongly the skin rides on the muscle layer rather than moving by itself."),
     schedule_name: Optional[str] = typer.Option(
@@ -87,6 +88,12 @@ def train(
         help="mlp and unet: add a linear map of the pose to each network's output and start it from the "
              "closed-form linear fit (--arch linear), so that the network learns what the linear pose "
              "correctives miss; --no-linear-start is the paper's network alone, from zero."),
+    recombine: float = typer.Option(
+        RECOMBINE_FRACTION, "--recombine", metavar="FRACTION", min=0.0, max=1.0,
+        help="mlp and unet: this share of each batch's frames is recombined with another frame of the batch on "
+             "one limb (its local rotations and the residuals of the landmarks it moves taken from the other "
+             "frame), so that the network learns each limb apart from the joint couplings of the training "
+             "shots; 0: the paper's training."),
     field_reach: Optional[float] = typer.Option(
         None, "--field-reach", metavar="METRES", min=0.0, show_default=False,
         help="Vertices farther than this along the surface from every training landmark keep the LBS motion "
@@ -111,13 +118,19 @@ def train(
     canonical marker residuals, with the paper's biomechanical priors (section 4.2).
 
     E_total = lambda_data E_data + sum over both layers of lambda_smooth E_smooth + lambda_bi E_bi +
-    lambda_stretch E_stretch + lambda_tang E_tang + lambda_vol E_vol, every lambda an option with the
+    lambda_stretch E_stretch + lambda_tang E_tang + lambda_vol E_vol, every prior's lambda an option with the
     supplementary's default, plus soma's lambda_mag E_mag (--magnitude-skin: the size of D_res, so that the
     skin rides on the muscle layer unless the data say otherwise). Adam, gradient clipping 1.0, batches of
     128 frames, as in the paper.
 
-    Where soma departs from the paper, and why (the modules soma_cli.model.schedule, .basis and .linear_fit
-    say more):
+    Where soma departs from the paper, and why (the modules soma_cli.model.schedule, .weights, .basis and
+    .linear_fit say more):
+
+    The markers' weight. --lambda-data defaults to 5000, the paper's 50 x 100: with soma's normalisation of
+    the energies (each a mean over the surface, its edges or the visible markers) the paper's balance lets
+    the priors outweigh the markers, and training from the closed-form start made the marker error on the
+    validation frames worse; the weight was chosen on validation frames (soma_cli.model.weights).
+    --lambda-data 50 is the paper's balance.
 
     Fields over the whole surface. The networks predict the displacement at the training landmarks (control points thinned to
     2 cm) and the fields over the whole surface are the smoothest ones with those values (the minimisers of
@@ -157,5 +170,6 @@ def train(
                        input_path(bind, "canonical", "canonical store"), out, architecture=architecture,
                        weights=weights, ablate=ablate, schedule_name=schedule_name, steps=steps, epochs=epochs,
                        batch_size=batch_size, lr=lr, prior_frames=prior_frames, holdout_markers=holdout_markers,
-                       linear_start=linear_start, field_reach=field_reach, clip=clip, seed=seed, device=device,
+                       linear_start=linear_start, recombine=recombine, field_reach=field_reach, clip=clip,
+                       seed=seed, device=device,
                        validation=validation, threads=threads, force=force, resume=resume))

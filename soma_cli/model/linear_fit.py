@@ -53,26 +53,44 @@ class LinearFit:
     validation_mm: dict
 
 
-def local_feature_columns(marker_weights: np.ndarray, joint_parents: np.ndarray,
-                          levels: int | None = JOINT_LEVELS) -> np.ndarray:
-    """Which pose features each landmark's regression sees: marker_weights (L, J) the landmarks' skin weights
-    (interpolated on their triangles), joint_parents (J,) (-1 for the root) -> (L, 9 (J - 1)) bool.
-
-    A landmark sees the features of every joint with a weight > 0 on it and of those joints' ancestors up to
-    `levels` generations; None: every feature (the global SMPL regression). The root has no features."""
+def local_joints(marker_weights: np.ndarray, joint_parents: np.ndarray, levels: int | None = JOINT_LEVELS) -> np.ndarray:
+    """The joints each landmark's residual depends on: marker_weights (L, J) the landmarks' skin weights
+    (interpolated on their triangles), joint_parents (J,) (-1 for the root) -> (L, J) bool: every joint with
+    a weight > 0 on it and those joints' ancestors up to `levels` generations (None: every joint)."""
     weights = np.nan_to_num(np.asarray(marker_weights, np.float64))
     parents = np.asarray(joint_parents, np.int64)
-    n_joints = len(parents)
     if levels is None:
-        return np.ones((len(weights), FEATURES_PER_JOINT * (n_joints - 1)), bool)
-    joints = weights > 0  # (L, J)
-    reached = joints.copy()
+        return np.ones((len(weights), len(parents)), bool)
+    reached = weights > 0  # (L, J)
     for _ in range(int(levels)):
         step = np.zeros_like(reached)
         for j in np.flatnonzero(parents >= 0):
             step[:, parents[j]] |= reached[:, j]
         reached |= step
-    return np.repeat(reached[:, 1:], FEATURES_PER_JOINT, axis=1)
+    return reached
+
+
+def local_feature_columns(marker_weights: np.ndarray, joint_parents: np.ndarray,
+                          levels: int | None = JOINT_LEVELS) -> np.ndarray:
+    """Which pose features each landmark's regression sees: marker_weights (L, J) the landmarks' skin weights
+    (interpolated on their triangles), joint_parents (J,) (-1 for the root) -> (L, 9 (J - 1)) bool.
+
+    A landmark sees the features of its `local_joints`; None: every feature (the global SMPL regression).
+    The root has no features."""
+    return np.repeat(local_joints(marker_weights, joint_parents, levels)[:, 1:], FEATURES_PER_JOINT, axis=1)
+
+
+def landmark_skin_weights(canonical: dict, n_vertices: int):
+    """The landmarks' barycentric interpolation (scipy CSR (L, N); unbound landmarks' rows zero) and their
+    interpolated skin weights (L, J) of a canonical store's arrays."""
+    from soma_cli.model.losses import marker_interpolation
+
+    faces = np.asarray(canonical["faces"], np.int64)
+    marker_face = np.asarray(canonical["marker_face"], np.int64)
+    bound = marker_face >= 0
+    bary = np.where(bound[:, None], np.nan_to_num(np.asarray(canonical["marker_bary"], np.float64)), 0.0)
+    interpolation = marker_interpolation(faces[np.maximum(marker_face, 0)], bary, n_vertices).csr
+    return interpolation, interpolation @ np.asarray(canonical["skin_weights"], np.float64)
 
 
 def _groups(mask: np.ndarray, landmarks: np.ndarray, columns: np.ndarray | None = None) -> list[np.ndarray]:
@@ -197,7 +215,6 @@ def fit_linear_model(model, data_source, canonical: dict, landmarks, validation_
     chosen alpha, the validation error (mm) of every alpha tried, what chose it."""
     import torch
 
-    from soma_cli.model.losses import marker_interpolation
     from soma_cli.model.networks import OUTPUT_UNIT_M
 
     if not model.n_controls:
@@ -208,12 +225,7 @@ def fit_linear_model(model, data_source, canonical: dict, landmarks, validation_
         raise ValueError("fit_linear_model needs a linear model or a network with a linear path")
     features, delta, mask = read_source(data_source)
     validation = read_source(validation_source) if validation_source is not None else None
-    faces = np.asarray(canonical["faces"], np.int64)
-    marker_face = np.asarray(canonical["marker_face"], np.int64)
-    bound = marker_face >= 0
-    bary = np.where(bound[:, None], np.nan_to_num(np.asarray(canonical["marker_bary"], np.float64)), 0.0)
-    interpolation = marker_interpolation(faces[np.maximum(marker_face, 0)], bary, model.n_vertices).csr
-    landmark_weights = interpolation @ np.asarray(canonical["skin_weights"], np.float64)  # (L, J)
+    interpolation, landmark_weights = landmark_skin_weights(canonical, model.n_vertices)
     columns = local_feature_columns(landmark_weights, canonical["joint_parents"], joint_levels)
     fit = fit_landmarks(features, delta, mask, landmarks, validation, columns=columns)
     coefficients = control_coefficients(fit, interpolation, model.basis_matrix(), landmarks)  # (K, P + 1, 3)

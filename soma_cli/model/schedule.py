@@ -7,8 +7,9 @@ constant 1e-4 for 20 epochs of 128 frames), and why:
   (`Schedule`, kind "plateau"), with a linear warm-up and learning-rate cuts on each plateau.
 - DEFAULT_LR, the plateau schedule's peak: 1e-3. The output basis (soma_cli.model.basis) makes the
   problem small and well-conditioned, and the cuts bring the rate down to 2.7e-5 before training ends.
-- MAGNITUDE_SKIN: the weight of E_mag (soma_cli.model.losses.magnitude_energy), the layer split.
+- The loss weights' departures (lambda_data, E_mag): soma_cli.model.weights.SOMA_WEIGHTS.
 - PRIOR_FRAMES: the priors are evaluated on 32 random frames of each batch (SomaObjective).
+- RECOMBINE_FRACTION: half of each batch's frames are recombined on one limb (soma_cli.model.augment).
 The paper's schedule stays available (`PAPER_SCHEDULE`, soma train --schedule paper).
 """
 
@@ -20,8 +21,9 @@ from typing import Sequence
 EPOCHS = 20
 DEFAULT_LR = 1e-3
 PAPER_LR = 1e-4
-MAGNITUDE_SKIN = 100.0
 PRIOR_FRAMES = 32
+RECOMBINE_FRACTION = 0.5
+"""soma train's share of each batch's frames recombined on one limb (soma_cli.model.augment, --recombine)."""
 
 
 @dataclass(frozen=True)

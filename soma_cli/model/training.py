@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from soma_cli.errors import ComputeError, InputError
+from soma_cli.model.augment import recombine as recombine_frames
 from soma_cli.model.checkpoint import (ModelConfig, canonical_digest, load_training_checkpoint,
                                       read_training_state, save_training_checkpoint)
 from soma_cli.model.losses import LossWeights, SomaObjective
@@ -389,15 +390,15 @@ def new_model(canonical: dict, joint_names: Sequence[str], *, architecture: str 
     """A fresh SomaModel with its output basis for a template, and its ModelConfig.
 
     canonical: canonical-store arrays; landmarks: the training landmarks (default: every bound one); reach:
-    the basis's anchor distance (default basis.REACH_M); weights: LossWeights (default LossWeights() with
-    soma's E_mag weight); linear_path: mlp / unet with a linear path (default: yes; see networks.py).
+    the basis's anchor distance (default basis.REACH_M); weights: LossWeights (default weights.SOMA_WEIGHTS,
+    soma train's); linear_path: mlp / unet with a linear path (default: yes; see networks.py).
     Returns (model, config, anchors (A,) vertex indices of the basis)."""
     from soma_cli.model.basis import REACH_M, output_basis
     from soma_cli.model.checkpoint import build_model
-    from soma_cli.model.schedule import MAGNITUDE_SKIN
+    from soma_cli.model.weights import SOMA_WEIGHTS
 
     if weights is None:
-        weights = LossWeights(magnitude_skin=MAGNITUDE_SKIN)
+        weights = SOMA_WEIGHTS
     if landmarks is None:
         landmarks = np.flatnonzero(np.asarray(canonical["marker_face"]) >= 0)
     basis, _, anchors = output_basis(canonical, landmarks, reach=REACH_M if reach is None else reach)
@@ -446,7 +447,7 @@ def train(model, data_source: ResidualSource, canonical: dict, config: ModelConf
           clip: float = GRAD_CLIP, seed: int = 0, device="cpu", checkpoint_dir=None, resume: bool = False,
           progress_callback: Callable[[TrainingEvent], None] | None = None,
           validation_source: ResidualSource | None = None, buffer_frames: int = BUFFER_FRAMES,
-          keep_last: int = 1, landmarks=None, prior_frames: int | None = None) -> list[dict]:
+          keep_last: int = 1, landmarks=None, prior_frames: int | None = None, recombine: float = 0.0) -> list[dict]:
     """Train `model` (a SomaModel, in place) on `data_source` with E_total of `config.loss_weights`.
 
     canonical: canonical-store arrays (see SomaObjective). schedule: a Schedule (default: the paper's
@@ -455,6 +456,8 @@ def train(model, data_source: ResidualSource, canonical: dict, config: ModelConf
     checkpoint folder epoch-NNNN is written after every round (the newest `keep_last` kept); with resume=True
     training continues after the newest one there (or starts afresh when there is none), and its settings
     must match. prior_frames: frames of each batch the priors are evaluated on (SomaObjective; None: all).
+    recombine: the share of each batch's frames recombined with another frame on one limb
+    (soma_cli.model.augment; 0: none, the paper's training).
     Returns the history: one dict per completed round with "epoch" (1-based, the round's last),
     "step" (optimisation steps so far), "lr", "train" (energy means), "validation" (evaluate() on
     validation_source, or None), "monitored", "seconds"; the last dict also has "converged" (bool) and
@@ -489,7 +492,8 @@ def train(model, data_source: ResidualSource, canonical: dict, config: ModelConf
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     hyper = {"batch_size": int(batch_size), "lr": float(lr), "clip": float(clip), "seed": int(seed),
              "buffer_frames": int(buffer_frames), "frames": frames_total, "chunks": lengths,
-             "schedule": schedule.to_dict(), "prior_frames": prior_frames}
+             "schedule": schedule.to_dict(), "prior_frames": prior_frames, "recombine": float(recombine)}
+    recombination = _recombination(canonical, model.n_vertices) if recombine > 0 else None
     per_epoch = _steps_per_epoch(lengths, batch_size, buffer_frames)
     epochs_per_round = 1 if schedule.kind == "epochs" else max(1, math.ceil(schedule.round_steps / per_epoch))
     history: list[dict] = []
@@ -530,6 +534,7 @@ def train(model, data_source: ResidualSource, canonical: dict, config: ModelConf
                 stop = "max_steps"
                 break
             rng = np.random.default_rng([int(seed), epoch])
+            recombine_rng = np.random.default_rng([int(seed), epoch, 1])
             torch.manual_seed(_epoch_seed(seed, epoch))
             frames_done = 0
             for chunks, batches in epoch_batches(lengths, batch_size, buffer_frames, rng):
@@ -543,7 +548,11 @@ def train(model, data_source: ResidualSource, canonical: dict, config: ModelConf
                     rate = _learning_rate(schedule, lr, step, plateau["reductions"])
                     for group in optimizer.param_groups:
                         group["lr"] = rate
-                    batch = _Batch(buffer.take(frames), device)
+                    part = buffer.take(frames)
+                    if recombination is not None:
+                        part = ResidualChunk(*recombine_frames(part.features, part.delta, part.mask, part.transforms,
+                                                               *recombination, recombine_rng, recombine))
+                    batch = _Batch(part, device)
                     d_musc, d_res = model(batch.features)
                     total, terms = objective(d_musc, d_res, batch.delta, batch.mask, batch.transforms)
                     optimizer.zero_grad(set_to_none=True)
@@ -604,6 +613,17 @@ def train(model, data_source: ResidualSource, canonical: dict, config: ModelConf
                                             validation, seconds, step=step))
     model.eval()
     return _finished(history, schedule, stop or ("epochs" if schedule.kind == "epochs" else "max_steps"))
+
+
+def _recombination(canonical: dict, n_vertices: int) -> tuple:
+    """What augment.recombine needs of a template: (parents (J,), limbs, landmark membership (L, limbs))."""
+    from soma_cli.model.augment import landmark_limbs, limbs
+    from soma_cli.model.linear_fit import landmark_skin_weights, local_joints
+
+    parents = np.asarray(canonical["joint_parents"], np.int64)
+    limb_list = limbs(parents)
+    _, weights = landmark_skin_weights(canonical, n_vertices)
+    return parents, limb_list, landmark_limbs(local_joints(weights, parents), limb_list)
 
 
 def _only_length_differs(made, wanted) -> bool:

@@ -50,3 +50,18 @@ class LossWeights:
 
 PAPER_WEIGHTS = LossWeights()
 """The supplementary's weights (E_mag off)."""
+
+DATA_WEIGHT = 5000.0
+"""soma train's lambda_data, 100 x the paper's 50: the priors at a hundredth of their weight against the
+markers. Why: with this repository's normalisation of the energies (each a mean over the surface, its edges
+or the visible markers: soma_cli.model.losses) the paper's 50 lets the priors outweigh the markers, and
+training from the closed-form start made the marker error on the validation frames worse while E_total
+fell. Chosen on validation frames (every fifth block of 25 frames of the demo subject's round-1 shots; the
+held-out round was not consulted) from 50, 500 and 5000, the largest tried
+(benchmarks/results/learning.md has the measurements). `soma train --lambda-data 50` is the paper's balance."""
+
+MAGNITUDE_SKIN = 100.0
+"""soma train's weight of E_mag (soma_cli.model.losses.magnitude_energy), the layer split."""
+
+SOMA_WEIGHTS = LossWeights(data=DATA_WEIGHT, magnitude_skin=MAGNITUDE_SKIN)
+"""soma train's default weights: the paper's priors, soma's lambda_data and E_mag."""

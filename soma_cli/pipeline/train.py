@@ -8,6 +8,7 @@ and writes the model folder and its per-epoch checkpoints.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 import os
 import shutil
 import sys
@@ -16,7 +17,7 @@ from typing import List, Optional
 
 from soma_cli.errors import InputError
 from soma_cli.model.schedule import DEFAULT_LR as PLATEAU_LR
-from soma_cli.model.schedule import MAGNITUDE_SKIN, PAPER_LR, PAPER_SCHEDULE, PRIOR_FRAMES, Schedule
+from soma_cli.model.schedule import PAPER_LR, PAPER_SCHEDULE, PRIOR_FRAMES, RECOMBINE_FRACTION, Schedule
 from soma_cli.runtime import log
 from soma_cli.runtime.devices import DEFAULT_DEVICE
 from soma_cli.runtime.devices import torch_device as torch_device_of
@@ -35,12 +36,13 @@ def train(residuals: List[Path], canonical: Path, out: Path, *, architecture: st
           steps: int = training_defaults.max_steps, epochs: int | None = None, batch_size: int = BATCH_SIZE,
           lr: float | None = None, prior_frames: int = PRIOR_FRAMES, holdout_markers: float = 0.0,
           linear_start: bool = True, field_reach: float | None = None, clip: float = CLIP, seed: int = 0,
+          recombine: float = RECOMBINE_FRACTION,
           device: str = DEFAULT_DEVICE, validation: Optional[List[Path]] = None, threads: int = DEFAULT_THREADS,
           force: bool = False, resume: bool = False) -> dict:
     """Train a model on `residuals` (residuals stores made with the canonical store `canonical`) into the model
     folder `out` -> the manifest (kind "model"). weights: loss weights by LossWeights field name (data,
-    smooth_muscle, ..., magnitude_skin), the others at their defaults (the paper's, and soma's E_mag weight
-    MAGNITUDE_SKIN); ablate: --ablate groups; schedule_name: plateau (default) or paper; the other options as
+    smooth_muscle, ..., magnitude_skin), the others at soma train's defaults (weights.SOMA_WEIGHTS: the
+    paper's priors, soma's lambda_data and E_mag); ablate: --ablate groups; schedule_name: plateau (default) or paper; the other options as
     soma train's (`soma train --help`). InputError before anything is written when an input or option is
     wrong; an interrupted run keeps its finished rounds in out/checkpoints for `resume`."""
     import numpy as np
@@ -80,7 +82,7 @@ def train(residuals: List[Path], canonical: Path, out: Path, *, architecture: st
     import torch
 
     from soma_cli.model import training
-    from soma_cli.model.losses import ABLATIONS, LossWeights
+    from soma_cli.model.losses import ABLATIONS
     from soma_cli.model.networks import ARCHITECTURES
 
     if architecture not in ARCHITECTURES:
@@ -92,7 +94,10 @@ def train(residuals: List[Path], canonical: Path, out: Path, *, architecture: st
     held_out = training.ChainedResiduals(held_out_stores, name="validation") if held_out_stores else None
     from soma_cli.model.checkpoint import save_model
     from soma_cli.model.losses import ablate as switch_off
+    from soma_cli.model.weights import SOMA_WEIGHTS
 
+    if not 0.0 <= recombine <= 1.0:
+        raise InputError(f"--recombine {recombine:g}: give a share of the frames between 0 and 1")
     if schedule_name is not None and schedule_name not in SCHEDULES:
         raise InputError(f"--schedule {schedule_name!r}: choose one of {', '.join(SCHEDULES)}")
     if schedule_name == "plateau" and epochs is not None:
@@ -111,7 +116,7 @@ def train(residuals: List[Path], canonical: Path, out: Path, *, architecture: st
                          "train on; hold out fewer")
 
     torch.set_num_threads(threads)
-    weights = switch_off(LossWeights(**dict({"magnitude_skin": MAGNITUDE_SKIN}, **(weights or {}))), ablation)
+    weights = switch_off(replace(SOMA_WEIGHTS, **(weights or {})), ablation)
     if field_reach is None:
         from soma_cli.model.basis import default_reach
 
@@ -148,7 +153,7 @@ def train(residuals: List[Path], canonical: Path, out: Path, *, architecture: st
                                            validation_source=held_out, schedule=schedule, batch_size=batch_size,
                                            lr=rate, clip=clip, seed=seed, device=torch_device,
                                            checkpoint_dir=checkpoints, resume=resume, progress_callback=progress,
-                                           prior_frames=prior_frames or None)
+                                           prior_frames=prior_frames or None, recombine=recombine)
         record.update(fitted)
         if architecture == "linear":
             record.update(converged=True, stop="closed form", steps=0, epochs=0, history=[])
