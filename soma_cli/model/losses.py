@@ -32,8 +32,10 @@ Where the paper is not exact, these choices (each documented at its function):
   divided by N, which is the paper's ||sqrt(M^-1) L D||^2 times mean(M)/N (and ||L M^-1 L D||^2_{M^-1}
   times mean(M)^3/N): constant factors per mesh, the relative weighting of the vertices is the paper's.
   The stretch weights sum to one (the paper's normalisation) and the tangential vertex areas are
-  normalised the same way (sum A_v = 1). So lambda_smooth = 100 against lambda_data = 50 says: a
-  millimetre of Laplacian at an average vertex costs twice a millimetre of marker error.
+  normalised the same way (sum A_v = 1). So lambda_smooth = 100 against the paper's lambda_data = 50
+  says: a millimetre of Laplacian at an average vertex costs twice a millimetre of marker error. Under
+  this normalisation the paper's balance lets the priors outweigh the markers; soma train weighs the
+  markers 100x more (soma_cli.model.weights.DATA_WEIGHT).
 - The uniform Laplacian is the valence-normalised umbrella operator (`umbrella_laplacian`).
 - E_data averages over all frames of the batch, frames without a visible marker counting 0.
 """
