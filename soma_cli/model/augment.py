@@ -81,26 +81,28 @@ def recombine(features, delta, mask, transforms, parents, limb_list, membership,
     features (B, P), delta (B, L, 3), mask (B, L) bool, transforms (B, J, 4, 4); parents (J,); limb_list
     from `limbs`; membership (L, n_limbs) from `landmark_limbs`. Returns new arrays of the same shapes (the
     inputs are not modified); with fewer than 2 frames, no limbs or fraction 0 the inputs' copies."""
-    features, delta = np.array(features, copy=True), np.array(delta, copy=True)
-    mask, transforms = np.array(mask, bool, copy=True), np.array(transforms, copy=True)
+    features_in, delta_in = np.asarray(features), np.asarray(delta)
+    mask_in, transforms_in = np.asarray(mask, bool), np.asarray(transforms)
+    features, delta, mask, transforms = (features_in.copy(), delta_in.copy(), mask_in.copy(),
+                                         transforms_in.copy())
     n = len(features)
     if n < 2 or not limb_list or fraction <= 0:
         return features, delta, mask, transforms
     chosen = np.flatnonzero(rng.random(n) < fraction)
     partners = (chosen + rng.integers(1, n, size=len(chosen))) % n  # never the frame itself
     which = rng.integers(0, len(limb_list), size=len(chosen))
-    source = (np.array(features, copy=True), np.array(delta, copy=True), np.array(mask, copy=True),
-              np.array(transforms, copy=True))
     parents = np.asarray(parents, np.int64)
-    for a, b, i in zip(chosen, partners, which):
-        joints = limb_list[i]
+    for i, joints in enumerate(limb_list):  # each recombined frame is written once, from the inputs
+        a, b = chosen[which == i], partners[which == i]
+        if not len(a):
+            continue
         columns = (9 * (joints[joints > 0] - 1)[:, None] + np.arange(9)).ravel()
-        features[a, columns] = source[0][b, columns]
+        features[np.ix_(a, columns)] = features_in[np.ix_(b, columns)]
         attach = parents[joints[~np.isin(parents[joints], joints)][0]]  # the parent of the limb's root
-        carry = source[3][a, attach] @ np.linalg.inv(source[3][b, attach])
-        transforms[a, joints] = carry @ source[3][b, joints]
-        inside, mixed = membership[:, i] == 1, membership[:, i] == -1
-        delta[a, inside] = source[1][b, inside]
-        mask[a, inside] = source[2][b, inside]
-        mask[a, mixed] = False
+        carry = transforms_in[a, attach] @ np.linalg.inv(transforms_in[b, attach])  # (n_a, 4, 4)
+        transforms[np.ix_(a, joints)] = carry[:, None] @ transforms_in[np.ix_(b, joints)]
+        inside, mixed = np.flatnonzero(membership[:, i] == 1), np.flatnonzero(membership[:, i] == -1)
+        delta[np.ix_(a, inside)] = delta_in[np.ix_(b, inside)]
+        mask[np.ix_(a, inside)] = mask_in[np.ix_(b, inside)]
+        mask[np.ix_(a, mixed)] = False
     return features, delta, mask, transforms
