@@ -72,10 +72,9 @@ def test_pipeline_on_tiny_subject(tiny_subject, pipeline_run):
           f"({lbs['dre25_mm']}, {linear['dre25_mm']}), true muscle layer {model['truth_muscle_layer_mean_mm']} "
           f"({lbs['truth_muscle_layer_mean_mm']}, {linear['truth_muscle_layer_mean_mm']}) mm")
     assert config["training"]["converged"] is True and config["training"]["stop"] == "plateau"
-    # the learning issue's targets were P90 <= 0.75 x and DRE>25 <= 0.60 x LBS; on the truth of f176188 (four
-    # named parts) the tiny subject gives DRE>25 0.61 x (16.81 / 27.57 mm; 0.57 x on the truth before it,
-    # benchmarks/results/synth_truth.md): the bar is 0.65 x until the model meets 0.60 again (issue 16)
-    assert model["p90_mm"] <= 0.75 * lbs["p90_mm"] and model["dre25_mm"] <= 0.65 * lbs["dre25_mm"]
+    # the learning issue's targets: held-out shot P90 at least 25% and DRE>25 at least 40% below LBS, the
+    # true muscle layer at least 10% below predicting none
+    assert model["p90_mm"] <= 0.75 * lbs["p90_mm"] and model["dre25_mm"] <= 0.60 * lbs["dre25_mm"]
     assert model["truth_muscle_layer_mean_mm"] <= 0.90 * lbs["truth_muscle_layer_mean_mm"]
     held = rows[("all", "soma", "held-out of soma")], rows[("all", "LBS", "held-out of soma")]
     assert held[0]["observations"] == held[1]["observations"] > 0 and held[0]["p90_mm"] < held[1]["p90_mm"]
