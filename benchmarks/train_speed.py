@@ -42,7 +42,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from infer_speed import body_template, squats_pose  # noqa: E402 - the benchmark's sibling
 
-from soma_cli.model.schedule import PRIOR_FRAMES  # noqa: E402 - soma train's defaults
+from soma_cli.model.schedule import PRIOR_FRAMES, RECOMBINE_FRACTION  # noqa: E402 - soma train's defaults
 from soma_cli.model.weights import SOMA_WEIGHTS  # noqa: E402
 
 SIZES = {"full": (None, 2310), "demo": (6000, 110)}  # name -> (vertices (None: full), markers), soma synth presets
@@ -170,7 +170,7 @@ def train_loop_rate(template: dict, data, batch_size: int, steps: int) -> tuple[
             stamps.append((time.perf_counter(), time.process_time()))
 
     train(model, source, arrays, config, epochs=1, batch_size=batch_size, progress_callback=on_event,
-          prior_frames=PRIOR_FRAMES)
+          prior_frames=PRIOR_FRAMES, recombine=RECOMBINE_FRACTION)
     gaps = np.diff(np.array(stamps), axis=0)
     best = 1 + int(np.argmin(gaps[1:, 0]))
     return float(gaps[best, 0]), float(gaps[best, 1]), float(gaps[0, 0])
