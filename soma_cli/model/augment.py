@@ -15,9 +15,9 @@ Recombination of frame a with a partner frame b on a limb (a chain of joints C: 
 2. Transforms (the skinning matrices A_j = G_j B_j^-1, bind-relative): a's outside C; on C,
    A_j = A_a(p) A_b(p)^-1 A_b(j), p the parent of C's root: b's limb attached to a's body. This is forward
    kinematics of the recombined local rotations, so the posed priors see a consistent pose.
-3. Residuals and visibility, per landmark by the joints its residual depends on (`linear_fit.
-   local_feature_columns`: the joints with a skin weight on it and their parents): all in C -> b's; none
-   in C -> a's; some -> not visible (unknown in the recombined frame).
+3. Residuals and visibility, per landmark by the joints its residual depends on (`linear_fit.local_joints`:
+   the joints with a skin weight on it and their parents): all in C -> b's; none in C -> a's; some -> not
+   visible (unknown in the recombined frame).
 
 Limbs (`limbs`): the subtrees rooted at the children of a joint with two or more children, of at least
 `MIN_LIMB_JOINTS` joints and at most a third of the skeleton (CMU's 31 joints: the two legs from the hip
@@ -74,7 +74,7 @@ def landmark_limbs(landmark_joints: np.ndarray, limb_list: list[np.ndarray]) -> 
 
 
 def recombine(features, delta, mask, transforms, parents, limb_list, membership, rng: np.random.Generator,
-              fraction: float = 0.5):
+              fraction: float):
     """Recombine a random `fraction` of a batch's frames (module docstring), each with a random other frame
     of the batch on a random limb.
 

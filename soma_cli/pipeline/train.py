@@ -8,10 +8,10 @@ and writes the model folder and its per-epoch checkpoints.
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 import os
 import shutil
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import List, Optional
 
@@ -42,8 +42,9 @@ def train(residuals: List[Path], canonical: Path, out: Path, *, architecture: st
     """Train a model on `residuals` (residuals stores made with the canonical store `canonical`) into the model
     folder `out` -> the manifest (kind "model"). weights: loss weights by LossWeights field name (data,
     smooth_muscle, ..., magnitude_skin), the others at soma train's defaults (weights.SOMA_WEIGHTS: the
-    paper's priors, soma's lambda_data and E_mag); ablate: --ablate groups; schedule_name: plateau (default) or paper; the other options as
-    soma train's (`soma train --help`). InputError before anything is written when an input or option is
+    paper's priors, soma's lambda_data and E_mag); ablate: --ablate groups; schedule_name: plateau (default)
+    or paper; recombine: soma_cli.model.augment's share of each batch; the other options as soma train's
+    (`soma train --help`). InputError before anything is written when an input or option is
     wrong; an interrupted run keeps its finished rounds in out/checkpoints for `resume`."""
     import numpy as np
 
