@@ -2,6 +2,7 @@
 demo preset's size, on this machine's CPU.
 
     .venv/bin/python benchmarks/train_speed.py [--steps N] [--threads N] [--sizes full,demo] [--profile]
+                                               [--malloc-defaults]
 
 Templates (as benchmarks/infer_speed.py builds them, nothing rendered): the full MakeHuman body of soma synth
 (12,262 vertices) with the studio preset's 2,310 markers, and the body decimated to the demo preset's 6,000
@@ -11,9 +12,14 @@ landmarks with 20% missing. The paper's defaults: the U-Net (512, 1024, 1024), b
 gradient clipping 1.0, LossWeights() (every energy on). The networks predict through soma train's output
 basis (soma_cli.model.basis, all bound landmarks as controls).
 
-Rows per size, over --steps timed steps after one untimed warm-up step (the best step): seconds and
-frames/s by the wall clock, and CPU seconds and frames per CPU second (all threads; on a machine shared with
-other work the wall clock says more about the others than about soma):
+The rows run in rounds: in each round every row takes one step on the same batch, one after the other, so
+that a machine whose speed drifts during the run (other load, a burstable virtual CPU: on the development
+machine the same row's best step varied by 1.5x between runs minutes apart) slows all rows of a round
+alike. Round 0 is an untimed warm-up; --steps rounds are timed. Per row: the best step's seconds and
+frames/s by the wall clock and its CPU seconds and frames per CPU second (all threads), and "vs networks
+only", the median over the rounds of the networks' CPU seconds over the row's in the same round. The
+process keeps the memory it frees for reuse as soma train does (soma_cli.runtime.memory.keep_freed_memory);
+--malloc-defaults measures glibc's defaults instead. Rows:
 - "networks only": the two networks forward, a sum of squares of their outputs backward, clipping and Adam:
   the floor that no choice of energies can beat;
 - "E_total (soma train)": the same step with soma train's objective (losses.SomaObjective with its E_mag
@@ -21,9 +27,9 @@ other work the wall clock says more about the others than about soma):
   forward, objective forward, backward through both, clipping + Adam);
 - "E_total (all energies)": the paper's objective, every prior on every frame of the batch;
 - "E_total, --ablate physics": the objective without E_bi, E_stretch and E_vol;
-- "training.train (1 epoch)": soma train's own loop (`model.training.train`, what `soma train` runs) on
-  --steps + 1 batches, the first batch untimed.
-Then each row's frames per CPU second relative to "networks only", the parts of an all-energies step, the
+- "training.train (1 epoch)": soma train's own loop (`model.training.train`, what `soma train` runs, with
+  its limb recombination) on a fresh model each round, one epoch of two batches, the first untimed.
+Then the parts of an all-energies step, the
 CPU seconds of each energy alone (forward + backward of the objective with only that energy's weights on, on
 fixed displacement fields; E_vol's skin->muscle and muscle->bone pairs apart), and with --profile torch's
 operator profile of one all-energies step.
@@ -44,6 +50,7 @@ from infer_speed import body_template, squats_pose  # noqa: E402 - the benchmark
 
 from soma_cli.model.schedule import PRIOR_FRAMES, RECOMBINE_FRACTION  # noqa: E402 - soma train's defaults
 from soma_cli.model.weights import SOMA_WEIGHTS  # noqa: E402
+from soma_cli.runtime.memory import keep_freed_memory  # noqa: E402
 
 SIZES = {"full": (None, 2310), "demo": (6000, 110)}  # name -> (vertices (None: full), markers), soma synth presets
 RESIDUAL_MM = 5.0
@@ -89,15 +96,14 @@ def batch_tensors(data, frames: slice):
             torch.as_tensor(mask[frames]), torch.as_tensor(transforms[frames], dtype=torch.float32))
 
 
-def timed_steps(model, optimizer, loss, data, batch_size: int, steps: int) -> list[dict]:
-    """One warm-up step then `steps` timed ones -> per timed step {"net", "loss", "backward", "update",
-    "step"} wall seconds and "cpu" (CPU seconds of the step, all threads). loss(d_musc, d_res, delta, mask,
-    transforms) -> scalar tensor."""
+def network_step(model, optimizer, loss, data, batch_size: int):
+    """step(k) -> one training step on batch k: {"net", "loss", "backward", "update", "step"} wall seconds
+    and "cpu" (CPU seconds of the step, all threads). loss(d_musc, d_res, delta, mask, transforms) -> scalar."""
     import torch
 
     params = [p for p in model.parameters() if p.requires_grad]
-    times = []
-    for k in range(steps + 1):
+
+    def step(k: int) -> dict:
         features, delta, mask, transforms = batch_tensors(data, slice(k * batch_size, (k + 1) * batch_size))
         cpu, t0 = time.process_time(), time.perf_counter()
         d_musc, d_res = model(features)
@@ -110,10 +116,9 @@ def timed_steps(model, optimizer, loss, data, batch_size: int, steps: int) -> li
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         optimizer.step()
         t4, cpu = time.perf_counter(), time.process_time() - cpu
-        if k > 0:
-            times.append({"net": t1 - t0, "loss": t2 - t1, "backward": t3 - t2, "update": t4 - t3, "step": t4 - t0,
-                          "cpu": cpu})
-    return times
+        return {"net": t1 - t0, "loss": t2 - t1, "backward": t3 - t2, "update": t4 - t3, "step": t4 - t0, "cpu": cpu}
+
+    return step
 
 
 ENERGIES = ("data", "smooth", "bi", "stretch", "tang", "vol_skin", "vol_muscle")  # groups of LossWeights names
@@ -152,28 +157,33 @@ def energy_costs(template: dict, data, batch_size: int, repeats: int = 1) -> dic
     return costs
 
 
-def train_loop_rate(template: dict, data, batch_size: int, steps: int) -> tuple[float, float, float]:
-    """soma train's loop (training.train, one epoch of steps + 1 batches) -> (best wall seconds per timed
-    batch, its CPU seconds, wall seconds to build the objective and run the first batch)."""
+def train_loop_step(template: dict, data, batch_size: int):
+    """step(k) -> soma train's loop (training.train, a fresh model, one epoch of batches k - 1 and k; the first
+    untimed, it also builds the objective) -> {"step": wall seconds of batch k, "cpu": its CPU seconds,
+    "first": wall seconds of the objective setup and batch k - 1}."""
     from soma_cli.formats.store import SCHEMAS
     from soma_cli.model.training import InMemoryResiduals, train
 
-    model, _, config = new_model(template, SOMA_WEIGHTS)
     arrays = {k: v for k, v in template.items() if k in SCHEMAS["canonical"].arrays}
-    n = (steps + 1) * batch_size
     features, delta, mask, transforms = data
-    source = InMemoryResiduals(features[:n], delta[:n], mask[:n], transforms[:n], chunk_frames=n)
-    stamps = [(time.perf_counter(), time.process_time())]
 
-    def on_event(event):
-        if event.kind == "batch":
-            stamps.append((time.perf_counter(), time.process_time()))
+    def step(k: int) -> dict:
+        model, _, config = new_model(template, SOMA_WEIGHTS)
+        frames = slice((k - 1) * batch_size, (k + 1) * batch_size)
+        source = InMemoryResiduals(features[frames], delta[frames], mask[frames], transforms[frames],
+                                   chunk_frames=2 * batch_size)
+        stamps = [(time.perf_counter(), time.process_time())]
 
-    train(model, source, arrays, config, epochs=1, batch_size=batch_size, progress_callback=on_event,
-          prior_frames=PRIOR_FRAMES, recombine=RECOMBINE_FRACTION)
-    gaps = np.diff(np.array(stamps), axis=0)
-    best = 1 + int(np.argmin(gaps[1:, 0]))
-    return float(gaps[best, 0]), float(gaps[best, 1]), float(gaps[0, 0])
+        def on_event(event):
+            if event.kind == "batch":
+                stamps.append((time.perf_counter(), time.process_time()))
+
+        train(model, source, arrays, config, epochs=1, batch_size=batch_size, progress_callback=on_event,
+              prior_frames=PRIOR_FRAMES, recombine=RECOMBINE_FRACTION)
+        gaps = np.diff(np.array(stamps), axis=0)
+        return {"step": float(gaps[-1, 0]), "cpu": float(gaps[-1, 1]), "first": float(gaps[0, 0])}
+
+    return step
 
 
 def main() -> None:
@@ -184,6 +194,8 @@ def main() -> None:
     parser.add_argument("--sizes", default="full,demo", help="template sizes to run, of full, demo (default both)")
     parser.add_argument("--profile", action="store_true", help="print torch's operator profile of one all-energies "
                                                                "step at the first size")
+    parser.add_argument("--malloc-defaults", action="store_true", help="leave glibc's malloc at its defaults "
+                        "instead of soma train's keep_freed_memory (to measure what that gains)")
     args = parser.parse_args()
     import torch
 
@@ -192,10 +204,12 @@ def main() -> None:
 
     threads = args.threads or DEFAULT_THREADS
     torch.set_num_threads(threads)
+    kept = False if args.malloc_defaults else keep_freed_memory()  # as soma train does
     sizes = args.sizes.split(",")
     frames = (args.steps + 1) * args.batch_size
     print(f"torch threads {threads}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; batch "
-          f"{args.batch_size}, {args.steps} timed steps per row after a warm-up step")
+          f"{args.batch_size}, {args.steps} rounds of one timed step per row after a warm-up round; freed memory "
+          f"{'kept for reuse (soma train)' if kept else 'returned to the kernel (glibc defaults)'}")
     rows, splits, energies = [], {}, {}
     for size in sizes:
         n_vertices, n_markers = SIZES[size]
@@ -205,42 +219,57 @@ def main() -> None:
         label = f"{size} ({template['skin'].shape[0]} vertices, {4 * n_markers} landmarks)"
         print(f"{label}: template and data in {time.perf_counter() - started:.0f} s")
 
+        steppers, setups = {}, {}
         model, optimizer, _ = new_model(template, LossWeights())
-        plain = timed_steps(model, optimizer, lambda dm, dr, *_: (dm ** 2).sum() + (dr ** 2).sum(), data,
-                            args.batch_size, args.steps)
-        best = min(plain, key=lambda t: t["step"])
-        rows.append((label, "networks only", best["step"], best["cpu"]))
+        steppers["networks only"] = network_step(model, optimizer,
+                                                 lambda dm, dr, *_: (dm ** 2).sum() + (dr ** 2).sum(), data,
+                                                 args.batch_size)
         for name, weights, prior_frames in (
                 ("E_total (soma train)", SOMA_WEIGHTS, PRIOR_FRAMES),
                 ("E_total (all energies)", LossWeights(), None),
                 ("E_total, --ablate physics", ablate(LossWeights(), "physics"), None)):
             started = time.perf_counter()
             objective = SomaObjective(template, weights, prior_frames=prior_frames)
-            setup_s = time.perf_counter() - started
+            setups[name] = time.perf_counter() - started
             model, optimizer, _ = new_model(template, weights)
-            steps = timed_steps(model, optimizer, lambda *a: objective(*a)[0], data, args.batch_size, args.steps)
-            best = min(steps, key=lambda t: t["step"])
-            rows.append((label, name, best["step"], best["cpu"]))
-            splits[label, name] = (best, setup_s)
+            steppers[name] = network_step(model, optimizer, lambda *a, o=objective: o(*a)[0], data, args.batch_size)
             if args.profile and name.startswith("E_total (soma") and size == sizes[0]:
-                from torch.profiler import ProfilerActivity, profile
+                profiled = steppers[name]
+        steppers["training.train (1 epoch)"] = train_loop_step(template, data, args.batch_size)
+        # rounds: every row takes one step on the same batch in turn, so that a machine whose speed drifts
+        # (other load, a burstable CPU) slows all rows of a round alike; round 0 is the untimed warm-up
+        timed = {name: [] for name in steppers}
+        for k in range(args.steps + 1):
+            for name, step in steppers.items():
+                if name.startswith("training.train") and k == 0:
+                    continue  # the loop's own first batch is its warm-up
+                result = step(k)
+                if k > 0:
+                    timed[name].append(result)
+        floor_cpu = [t["cpu"] for t in timed["networks only"]]
+        for name, steps in timed.items():
+            best = min(steps, key=lambda t: t["step"])
+            ratio = float(np.median([f / t["cpu"] for f, t in zip(floor_cpu, steps)]))
+            rows.append((label, name, best["step"], best["cpu"], ratio))
+            if name.startswith("E_total"):
+                splits[label, name] = (best, setups[name])
+        splits[label, "training.train (1 epoch)"] = (None, min(t["first"] for t in timed["training.train (1 epoch)"]))
+        if args.profile and size == sizes[0]:
+            from torch.profiler import ProfilerActivity, profile
 
-                with profile(activities=[ProfilerActivity.CPU]) as prof:
-                    timed_steps(model, optimizer, lambda *a: objective(*a)[0], data, args.batch_size, 0)
-                profile_table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20)
-        loop_s, loop_cpu, first_s = train_loop_rate(template, data, args.batch_size, args.steps)
-        rows.append((label, "training.train (1 epoch)", loop_s, loop_cpu))
-        splits[label, "training.train (1 epoch)"] = (None, first_s)
+            with profile(activities=[ProfilerActivity.CPU]) as prof:
+                profiled(0)
+            profile_table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20)
         energies[label] = energy_costs(template, data, args.batch_size)
 
     print(f"\n{'template':<38} {'row':<27} {'s/step':>7} {'frames/s':>9} {'CPU s':>6} {'frames/CPU-s':>13} "
           f"{'vs networks only':>17}")
     print("-" * 122)
-    floor = {label: cpu for label, name, _, cpu in rows if name == "networks only"}
-    for label, name, seconds, cpu in rows:
+    for label, name, seconds, cpu, ratio in rows:
         print(f"{label:<38} {name:<27} {seconds:>7.2f} {args.batch_size / seconds:>9.1f} {cpu:>6.2f} "
-              f"{args.batch_size / cpu:>13.1f} {floor[label] / cpu:>16.2f}x")
-    print("(vs networks only: frames per CPU second relative to that row's; wall times suffer from other load)")
+              f"{args.batch_size / cpu:>13.1f} {ratio:>16.2f}x")
+    print("(s/step, frames/s, CPU s, frames/CPU-s: the row's best step; vs networks only: the median over the "
+          "rounds of the networks' CPU seconds / the row's, in the same round)")
     print("\nwhere an all-energies step goes (wall seconds of the best step):")
     for (label, name), (best, setup_s) in splits.items():
         if best is None:

@@ -301,6 +301,21 @@ def test_a_non_finite_loss_stops_training_with_the_step_named(tmp_path):
     assert training.latest_checkpoint(tmp_path) is None  # the failing round is not checkpointed
 
 
+def test_a_non_finite_gradient_under_a_finite_loss_stops_training(tmp_path):
+    """The gradient check rides on the clipping's norm: one NaN in one parameter's gradient is enough."""
+    canonical = markered_limb(60)
+    features, delta, mask, transforms, _ = planted_residuals(canonical, 40, 2)
+    model, config, _ = training.new_model(canonical, ["root", "elbow", "wrist"], seed=0)
+    weight = next(p for p in model.parameters() if p.requires_grad and p.dim() == 2)
+    weight.register_hook(lambda grad: torch.where(torch.arange(grad.numel()).view_as(grad) == 7,
+                                                  torch.full_like(grad, float("nan")), grad))
+    source = training.InMemoryResiduals(features, delta, mask, transforms, chunk_frames=20)
+    with pytest.raises(training.TrainingError, match=r"step 1 \(epoch 1\): gradient is not finite"):
+        training.train(model, source, canonical, config, schedule=Schedule(max_steps=10), batch_size=8,
+                       checkpoint_dir=tmp_path)
+    assert training.latest_checkpoint(tmp_path) is None
+
+
 def test_soma_trains_a_planted_bulge_to_convergence_at_its_defaults(capsys):
     """soma train's defaults (the U-Net through the output basis, the plateau schedule from its peak rate,
     the priors on 32 frames of each batch, E_mag): a pose-driven bulge of up to 1 cm seen at 120 of 150

@@ -323,6 +323,9 @@ def test_energies_pass_gradcheck():
     }
     for name, energy in checks.items():
         assert torch.autograd.gradcheck(energy, (field(),)), name
+    # the prism volumes' hand-written gradient, in both layers at once
+    assert torch.autograd.gradcheck(lambda o, i: losses.prism_volumes(bind + o, 0.8 * bind + i, prisms),
+                                    (field(), field()))
 
 
 def test_sparse_operator_gradient_of_a_non_symmetric_matrix():

@@ -1,4 +1,5 @@
-"""soma_cli.runtime.memory: the malloc arena cap that keeps a long streamed run's RSS flat."""
+"""soma_cli.runtime.memory: the malloc arena cap that keeps a long streamed run's RSS flat, and the setting
+that keeps freed blocks for reuse in training."""
 
 import os
 import re
@@ -47,3 +48,39 @@ def test_arena_cap_makes_threads_share_the_arenas():
     env["MALLOC_ARENA_MAX"] = "1"
     kept, arenas = _run("cap", env)
     assert (kept, arenas) == ("False", 1)  # the user's own setting is left alone
+
+
+KEEP_SCRIPT = textwrap.dedent("""
+    import ctypes, sys
+    from soma_cli.runtime.memory import keep_freed_memory
+    kept = keep_freed_memory() if sys.argv[1] == "keep" else False
+
+    class Info(ctypes.Structure):  # glibc's struct mallinfo2
+        _fields_ = [(name, ctypes.c_size_t) for name in
+                    ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+                     "fordblks", "keepcost")]
+    libc = ctypes.CDLL("libc.so.6")
+    libc.mallinfo2.restype = Info
+    libc.malloc.restype = ctypes.c_void_p
+    libc.free.argtypes = [ctypes.c_void_p]
+    block = libc.malloc(8 << 20)  # 8 MiB: above glibc's default mmap threshold
+    mapped = libc.mallinfo2().hblkhd
+    libc.free(block)
+    print(kept, mapped >= 8 << 20, libc.mallinfo2().fordblks >= 8 << 20)
+""")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt and mallinfo2")
+def test_kept_memory_serves_large_blocks_from_the_heap_and_keeps_them_after_free():
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+
+    def run(mode, extra=None):
+        return subprocess.run([sys.executable, "-c", KEEP_SCRIPT, mode], capture_output=True, text=True,
+                              env={**env, **(extra or {})}, cwd=REPO, check=True).stdout.split()
+
+    # kept: the 8 MiB block comes from the heap (not a mapping of its own) and stays there once freed
+    assert run("keep") == ["True", "False", "True"]
+    # glibc's defaults: the block is a mapping of its own, returned to the kernel at free
+    assert run("default") == ["False", "True", "False"]
+    # the user's own setting is left alone
+    assert run("keep", {"MALLOC_TRIM_THRESHOLD_": "131072"})[0] == "False"

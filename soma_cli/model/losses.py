@@ -16,7 +16,11 @@ a (B, N, 3) tensor; the networks' training output is stored that way, so the vie
 map of a field over the mesh (the Laplacian, edge vectors, marker interpolation, prism corner differences)
 is a sparse matrix built once per template (`SparseOperator`), applied to the (N, 3B) matrix: no gathers,
 and the per-frame arithmetic runs over contiguous frames. On this CPU that is 3-5x faster than gathering
-(B, F, 3, 3) corner arrays, whose backward passes dominate a training step at 13k vertices.
+(B, F, 3, 3) corner arrays, whose backward passes dominate a training step at 13k vertices. The edge
+vectors and the prism pieces come out coordinate-major, (3, E, B) and (3, F, B) (`coordinate_major`), so
+their per-element products run over contiguous blocks; the two costliest energies, E_vol and E_stretch,
+have their gradients written by hand (`_PrismVolumes`, `_Stretch`; tested by gradcheck) instead of
+autograd's many elementwise passes through them.
 
 Where the paper is not exact, these choices (each documented at its function):
 - Units. Energies are evaluated in the stores' unit, metres (squared lengths in m^2, E_vol in m^3). The
@@ -169,33 +173,114 @@ def marker_interpolation(marker_faces: np.ndarray, marker_bary: np.ndarray, n_ve
 
 
 def edge_difference(edges: np.ndarray, n_vertices: int) -> SparseOperator:
-    """(E, N) operator of edge vectors: (A x)_e = x_u - x_v for edge e = (u, v)."""
-    return SparseOperator(_selection(len(edges), n_vertices, [edges[:, 0], edges[:, 1]], [1.0, -1.0]))
+    """(3E, 3N) operator of edge vectors, vertex-major rows in (3 v + c), coordinate-major rows out
+    (E c + e): (A x)_e = x_u - x_v for edge e = (u, v), each coordinate a contiguous block
+    (`coordinate_major`)."""
+    return SparseOperator(coordinate_major(_selection(len(edges), n_vertices, [edges[:, 0], edges[:, 1]],
+                                                      [1.0, -1.0])))
+
+
+def coordinate_major(matrix):
+    """A scipy (M, N) matrix acting on points -> the (3M, 3N) CSR matrix acting on a vertex-major (N, 3, B)
+    layer viewed as (3N, B) rows (3 v + c) that returns coordinate-major rows (M c + m): (3, M, B). Each
+    coordinate of the result is one contiguous (M, B) block, so the per-element arithmetic after it runs
+    over contiguous memory, and nothing is transposed."""
+    import scipy.sparse as sp
+
+    coo = sp.coo_matrix(matrix)
+    m, n = coo.shape
+    rows = np.concatenate([c * m + coo.row for c in range(3)])
+    columns = np.concatenate([3 * coo.col + c for c in range(3)])
+    return sp.csr_matrix((np.tile(coo.data, 3), (rows, columns)), shape=(3 * m, 3 * n))
 
 
 @dataclass
 class PrismOperators:
-    """The linear pieces of the prism volumes over faces (F, 3) = (x1, x2, x3) corners: `first` x1 - x3,
-    `second` x2 - x3, `centroid` (x1 + x2 + x3) / 3, each an (F, N) operator."""
+    """The linear pieces of the prism volumes over faces (F, 3) = (x1, x2, x3) corners: a = x1 - x3,
+    b = x2 - x3 and the centroid (x1 + x2 + x3) / 3, as one (9F, 3N) operator `pieces` from a layer's
+    vertex-major rows to coordinate-major rows (`coordinate_major`; row 3F c + k: coordinate c, piece k of
+    [a; b; centroid]). So `split` yields each coordinate of each piece as a contiguous (F, B) block."""
 
-    first: SparseOperator
-    second: SparseOperator
-    centroid: SparseOperator
+    pieces: SparseOperator
+    n_prisms: int
 
     @classmethod
     def of(cls, faces: np.ndarray, n_vertices: int) -> "PrismOperators":
+        import scipy.sparse as sp
+
         f = np.asarray(faces, np.int64)
         n = len(f)
-        return cls(SparseOperator(_selection(n, n_vertices, [f[:, 0], f[:, 2]], [1.0, -1.0])),
-                   SparseOperator(_selection(n, n_vertices, [f[:, 1], f[:, 2]], [1.0, -1.0])),
-                   SparseOperator(_selection(n, n_vertices, [f[:, 0], f[:, 1], f[:, 2]], [1 / 3, 1 / 3, 1 / 3])))
+        pieces = sp.vstack([_selection(n, n_vertices, [f[:, 0], f[:, 2]], [1.0, -1.0]),
+                            _selection(n, n_vertices, [f[:, 1], f[:, 2]], [1.0, -1.0]),
+                            _selection(n, n_vertices, [f[:, 0], f[:, 1], f[:, 2]], [1 / 3, 1 / 3, 1 / 3])])
+        return cls(SparseOperator(coordinate_major(pieces)), n)
+
+    def split(self, layer: torch.Tensor):
+        """(N, 3, B) layer -> its pieces (a, b, centroid), each (3, F, B) coordinate-major."""
+        f = self.n_prisms
+        pieces = self.pieces.matmul(layer.reshape(-1, layer.shape[-1])).view(3, 3 * f, layer.shape[-1])
+        return pieces[:, :f], pieces[:, f:2 * f], pieces[:, 2 * f:]
+
+    def empty_pieces(self, like: torch.Tensor):
+        """An uninitialised (3, 3F, B) block of pieces and its (a, b, centroid) views, for `adjoint`."""
+        f = self.n_prisms
+        pieces = like.new_empty((3, 3 * f, like.shape[-1]))
+        return pieces, (pieces[:, :f], pieces[:, f:2 * f], pieces[:, 2 * f:])
+
+    def adjoint(self, pieces: torch.Tensor) -> torch.Tensor:
+        """The adjoint of `split`: a (3, 3F, B) block of pieces -> (N, 3, B)."""
+        frames = pieces.shape[-1]
+        return self.pieces.transposed().matmul(pieces.view(-1, frames)).view(-1, 3, frames)
 
 
-def _cross(a, b):
-    """Cross product over axis 1 of (M, 3, B) fields."""
-    a0, a1, a2 = a.unbind(1)
-    b0, b1, b2 = b.unbind(1)
-    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim=1)
+def _cross_into(out, a, b, add: bool = False):
+    """out = a x b (add=False) or out += a x b, for (3, F, B) coordinate-major fields: per coordinate one
+    product and one fused multiply-add over contiguous (F, B) blocks, no temporaries."""
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        if add:
+            out[i].addcmul_(a[j], b[k])
+        else:
+            torch.mul(a[j], b[k], out=out[i])
+        out[i].addcmul_(a[k], b[j], value=-1.0)
+    return out
+
+
+class _PrismVolumes(torch.autograd.Function):
+    """prism_volumes with its gradient by hand: V = (1/12) n . h (see prism_volumes) is linear in h and in
+    each of a_o, b_o, a_i, b_i, so with w = dE/dV / 12 and s_a = a_o + a_i, s_b = b_o + b_i:
+        dE/dh = w n,  dE/da_o = (b_o + s_b) x (w h),  dE/da_i = (b_i + s_b) x (w h),
+        dE/db_o = (w h) x (a_o + s_a),  dE/db_i = (w h) x (a_i + s_a),
+    and dE/d(centroid_o) = dE/dh = -dE/d(centroid_i). Four cross products written in place, where autograd
+    through the forward's three runs some forty elementwise products, their stacks and copies (E_vol was the
+    costliest energy of a training step)."""
+
+    @staticmethod
+    def forward(ctx, outer, inner, prisms: PrismOperators):
+        a_o, b_o, c_o = prisms.split(outer)
+        a_i, b_i, c_i = prisms.split(inner)
+        s_a, s_b = a_o + a_i, b_o + b_i
+        normal = _cross_into(torch.empty_like(s_a), a_o, b_o)
+        _cross_into(normal, a_i, b_i, add=True)
+        _cross_into(normal, s_a, s_b, add=True)
+        height = c_o.sub_(c_i)  # c_o is a view of this call's own pieces: no one else sees it
+        ctx.prisms = prisms
+        ctx.save_for_backward(a_o, b_o, a_i, b_i, s_a, s_b, normal, height)
+        return (normal[0] * height[0]).addcmul_(normal[1], height[1]).addcmul_(normal[2], height[2]).div_(12.0)
+
+    @staticmethod
+    def backward(ctx, grad):
+        a_o, b_o, a_i, b_i, s_a, s_b, normal, height = ctx.saved_tensors
+        w = grad / 12.0
+        height_w = height * w
+        grads = [None, None, None]
+        for index, (a, b, sign) in enumerate(((a_o, b_o, 1.0), (a_i, b_i, -1.0))):
+            if ctx.needs_input_grad[index]:
+                pieces, (grad_a, grad_b, grad_centroid) = ctx.prisms.empty_pieces(height)
+                _cross_into(grad_a, b + s_b, height_w)
+                _cross_into(grad_b, height_w, a + s_a)
+                torch.mul(normal, w if sign > 0 else -w, out=grad_centroid)
+                grads[index] = ctx.prisms.adjoint(pieces)
+        return tuple(grads)
 
 
 def prism_volumes(outer, inner, prisms: PrismOperators):
@@ -206,15 +291,12 @@ def prism_volumes(outer, inner, prisms: PrismOperators):
     a = x1 - x3, b = x2 - x3 on each layer (o outer, i inner) and h = centroid_o - centroid_i = d_xi,
     d_alpha = xi a_o + (1 - xi) a_i (d_beta alike), and the nodes satisfy sum xi^2 = sum (1 - xi)^2 = 2/3,
     sum xi (1 - xi) = 1/3, so
-        V = (1/12) [a_o x b_o + a_i x b_i + (a_o + a_i) x (b_o + b_i)] . h.
+        V = (1/12) n . h,   n = a_o x b_o + a_i x b_i + (a_o + a_i) x (b_o + b_i).
     Positive when the inner triangle lies beneath the outer one (counter-clockwise outer corners seen from
-    outside), negative for an inverted prism; tested equal to mesh_ops.prism_volume.
+    outside), negative for an inverted prism; tested equal to mesh_ops.prism_volume. Differentiable in both
+    layers (`_PrismVolumes`, its gradient by hand).
     """
-    a_o, b_o = prisms.first(outer), prisms.second(outer)
-    a_i, b_i = prisms.first(inner), prisms.second(inner)
-    height = prisms.centroid(outer) - prisms.centroid(inner)
-    normal = _cross(a_o, b_o) + _cross(a_i, b_i) + _cross(a_o + a_i, b_o + b_i)
-    return (normal * height).sum(1) / 12.0
+    return _PrismVolumes.apply(outer, inner, prisms)
 
 
 def _per_frame(squares: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -299,23 +381,43 @@ def edge_weights(vertices: np.ndarray, faces: np.ndarray, edges: np.ndarray) -> 
     return weights / total
 
 
+class _Stretch(torch.autograd.Function):
+    """stretch_energy with its gradient by hand: with l_e = ||x_e|| the edge lengths and r_e = l_e - L_e,0,
+    dE/dx_e = 2 w_e r_e x_e / l_e. One pass over the edges each way, where autograd's runs nine."""
+
+    @staticmethod
+    def forward(ctx, vertices, edges: SparseOperator, rest_lengths, weights):
+        frames = vertices.shape[-1]
+        vectors = edges.matmul(vertices.reshape(-1, frames)).view(3, -1, frames)  # (3, E, B)
+        # an edge of zero length gets the floor: its gradient below is 0 (x_e = 0), not NaN
+        lengths = (vectors[0] * vectors[0]).addcmul_(vectors[1], vectors[1]).addcmul_(vectors[2], vectors[2]) \
+            .clamp_min_(torch.finfo(vectors.dtype).tiny).sqrt_()
+        strain = lengths - rest_lengths[:, None]
+        ctx.edges = edges
+        ctx.save_for_backward(vectors, lengths, strain, weights)
+        return weights @ (strain * strain)
+
+    @staticmethod
+    def backward(ctx, grad):
+        vectors, lengths, strain, weights = ctx.saved_tensors
+        scale = (strain / lengths).mul_(2.0 * weights[:, None] * grad[None, :])  # (E, B)
+        frames = vectors.shape[-1]
+        return ctx.edges.transposed().matmul((vectors * scale).view(-1, frames)).view(-1, 3, frames), None, None, None
+
+
 def stretch_energy(vertices, edges: SparseOperator, rest_lengths, weights):
     """E_stretch for one layer (paper section 4.3), per frame.
 
-    vertices: (N, 3, B) vertex-major deformed canonical layer (bind + D); edges: (E, N) `edge_difference`;
+    vertices: (N, 3, B) vertex-major deformed canonical layer (bind + D); edges: (3E, 3N) `edge_difference`;
     rest_lengths: (E,) L_uv,0 in the bind layer; weights: (E,) w_uv summing to 1 (`edge_weights`).
     Returns (B,):
 
         E_stretch = sum_(u,v) w_uv (||v_u - v_v|| - L_uv,0)^2
 
     Edge cases: zero for any rigid motion of the layer; an edge of zero current length has gradient 0
-    (the norm's subgradient) instead of NaN.
+    (the norm's subgradient) instead of NaN. Differentiable in the vertices (`_Stretch`, by hand).
     """
-    vectors = edges(vertices)  # (E, 3, B)
-    # sqrt of a clamped sum (not vector_norm, whose reduction over the middle axis is ~20x slower here);
-    # the clamp's zero gradient below the floor gives the subgradient 0 at zero length
-    lengths = torch.sqrt((vectors * vectors).sum(1).clamp_min(torch.finfo(vectors.dtype).tiny))
-    return weights @ (lengths - rest_lengths[:, None]) ** 2
+    return _Stretch.apply(vertices, edges, rest_lengths, weights)
 
 
 def tangential_energy(displacement, normals, areas):

@@ -361,14 +361,15 @@ def _steps_per_epoch(lengths: Sequence[int], batch_size: int, buffer_frames: int
     return sum(len(batches) for _, batches in plan)
 
 
-def _non_finite(total, terms: dict, params) -> str | None:
-    """The energy (or 'gradient') that is not finite, or None."""
+def _non_finite(total, terms: dict, gradient_norm) -> str | None:
+    """The energy (or 'gradient') that is not finite, or None. gradient_norm: the 2-norm of all the gradients,
+    which is finite exactly when every gradient is (or their squares overflow): one pass over the gradients,
+    shared with the clipping, where a per-tensor check costs as much as the optimiser's step."""
     if not bool(torch.isfinite(total)):
         bad = [k for k, v in terms.items() if not bool(torch.isfinite(v))]
         return f"energy {bad[0]}" if bad else "E_total"
-    for p in params:
-        if p.grad is not None and not bool(torch.isfinite(p.grad).all()):
-            return "gradient"
+    if not bool(torch.isfinite(gradient_norm)):
+        return "gradient"
     return None
 
 
@@ -557,13 +558,14 @@ def train(model, data_source: ResidualSource, canonical: dict, config: ModelConf
                     total, terms = objective(d_musc, d_res, batch.delta, batch.mask, batch.transforms)
                     optimizer.zero_grad(set_to_none=True)
                     total.backward()
-                    bad = _non_finite(total, terms, params)
+                    gradient_norm = torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None])
+                    bad = _non_finite(total, terms, gradient_norm)
                     if bad is not None:
                         raise TrainingError(f"step {step + 1} (epoch {epoch + 1}): {bad} is not finite; training "
                                             "stopped, the last round's checkpoint is kept. Check the residuals "
                                             "(soma info --verify) or lower --lr")
                     if clip > 0:
-                        torch.nn.utils.clip_grad_norm_(params, clip)
+                        torch.nn.utils.clip_grads_with_norm_(params, clip, gradient_norm)
                     optimizer.step()
                     step += 1
                     values = {k: float(v.detach()) for k, v in terms.items()}

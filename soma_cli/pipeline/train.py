@@ -21,6 +21,7 @@ from soma_cli.model.schedule import PAPER_LR, PAPER_SCHEDULE, PRIOR_FRAMES, RECO
 from soma_cli.runtime import log
 from soma_cli.runtime.devices import DEFAULT_DEVICE
 from soma_cli.runtime.devices import torch_device as torch_device_of
+from soma_cli.runtime.memory import keep_freed_memory
 
 training_defaults = Schedule()
 CHECKPOINTS = "checkpoints"
@@ -117,6 +118,7 @@ def train(residuals: List[Path], canonical: Path, out: Path, *, architecture: st
                          "train on; hold out fewer")
 
     torch.set_num_threads(threads)
+    keep_freed_memory()
     weights = switch_off(replace(SOMA_WEIGHTS, **(weights or {})), ablation)
     if field_reach is None:
         from soma_cli.model.basis import default_reach

@@ -9,6 +9,17 @@ single arena the threads of OpenCV and the video decoder queue on its lock. Larg
 benchmarks/results/history-from-docstrings.md; benchmarks/scale.py measures every stage's peak memory.
 A MALLOC_ARENA_MAX set in the environment is the user's choice and is kept.
 
+`keep_freed_memory()`: a training step allocates and frees a few hundred tensors of 0.1-20 MB (the
+energies' per-frame fields). glibc serves blocks above its mmap threshold (128 KiB at start, raised as it
+sees them freed) with fresh mappings and gives them, and the top of its heap beyond the trim threshold,
+back to the kernel when they are freed, so the next step takes a page fault for every page it writes
+again. On a virtual machine a fault costs far more than the arithmetic: on the development machine the
+elementwise operations of E_vol ran 4-6x slower than on memory the process kept. Raising the mmap threshold
+to glibc's ceiling (32 MiB on 64-bit) and never trimming keeps the freed blocks for reuse; the cost is that
+the process keeps its peak memory until it exits, which is why only the commands that train or predict
+in steps of whole batches ask for it. MALLOC_MMAP_THRESHOLD_ or MALLOC_TRIM_THRESHOLD_ set in the
+environment is the user's choice and is kept.
+
 `workers_within_memory(workers, bytes_per_worker)`: the worker count a stage may start without running the
 machine out of memory, from the stage's estimate of one worker's peak (e.g. capture.tracks.chunk_memory_bytes)
 and the memory available now.
@@ -19,7 +30,25 @@ from __future__ import annotations
 import os
 import sys
 
-_M_ARENA_MAX = -8  # glibc's mallopt parameter number (malloc.h)
+# glibc's mallopt parameter numbers (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_ARENA_MAX = -1, -3, -8
+KEPT_BLOCK_BYTES = 32 * 1024 * 1024  # glibc's largest mmap threshold on 64-bit (DEFAULT_MMAP_THRESHOLD_MAX)
+
+
+def _mallopt():
+    """glibc's mallopt(param, value) -> 1 on success, or None off glibc (musl and others have none)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+    import ctypes.util
+
+    try:
+        mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return None
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    return mallopt
 
 
 def limit_malloc_arenas(arenas: int | None = None) -> bool:
@@ -27,23 +56,24 @@ def limit_malloc_arenas(arenas: int | None = None) -> bool:
     started later share them). Returns
     whether the cap is in force: False off glibc (other allocators do not have the problem the same way) or
     when MALLOC_ARENA_MAX is set in the environment (glibc applied it at start)."""
-    if not sys.platform.startswith("linux") or "MALLOC_ARENA_MAX" in os.environ:
-        return False
-    import ctypes
-    import ctypes.util
-
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # musl and others have no mallopt
+    mallopt = _mallopt()
+    if mallopt is None or "MALLOC_ARENA_MAX" in os.environ:
         return False
     if arenas is None:
         from soma_cli.runtime.cpus import usable_cpus
 
         arenas = max(2, usable_cpus())
-    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
-    mallopt.restype = ctypes.c_int
     return mallopt(_M_ARENA_MAX, int(arenas)) == 1
+
+
+def keep_freed_memory() -> bool:
+    """Keep the blocks this process frees for its own reuse (module docstring): glibc's mmap threshold at
+    KEPT_BLOCK_BYTES, trimming off. Returns whether both are in force: False off glibc or when
+    MALLOC_MMAP_THRESHOLD_ or MALLOC_TRIM_THRESHOLD_ is set in the environment (glibc applied it at start)."""
+    mallopt = _mallopt()
+    if mallopt is None or {"MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_"} & set(os.environ):
+        return False
+    return (mallopt(_M_MMAP_THRESHOLD, KEPT_BLOCK_BYTES) == 1) & (mallopt(_M_TRIM_THRESHOLD, 2 ** 31 - 1) == 1)
 
 
 # A worker's estimate is a measured peak; the rest of the machine (the parent, the page cache a run reads
