@@ -99,6 +99,20 @@ def test_truth_store_numbers(tiny_subject):
     majority = np.array([np.bincount(row[row >= 0]).argmax() if (row >= 0).sum() >= 3
                          and np.bincount(row[row >= 0]).max() >= 3 else -1 for row in per_marker])
     np.testing.assert_array_equal(marker_muscle, majority)
+    # the skin the suit covers: every true corner's face lies on it, and the hands, feet and face are bare
+    covered = truth.read("suit_covered")
+    n_vertices = d_skin.shape[1]
+    assert covered.shape == (n_vertices,) and covered.dtype == bool
+    from soma_cli.formats.mesh import read_mesh
+    from soma_cli.formats.subject import load_skin_weights
+
+    _, skin_faces = read_mesh(tiny_subject / "layers/skin_bind.obj")
+    assert covered[skin_faces[truth.read("corner_face")]].all()
+    weights, names = load_skin_weights(tiny_subject / "layers/skin_weights.json")
+    hands = weights[:, [names.index(j) for j in ("LeftHand", "RightHand")]].sum(1) > 0.5
+    assert hands.any() and not covered[hands].any()
+    print(f"suit-covered skin: {covered.mean():.0%} of the vertices")
+    assert 0.4 < covered.mean() < 0.9
 
 
 def test_rendered_markers_are_detectable(tiny_subject):

@@ -227,6 +227,8 @@ SCHEMAS: dict[str, StoreSchema] = {
             "marker_muscle": _a("int32", ["M"], "individual muscle under each marker: the one under at least 3 "
                                 "of its 4 corners (corner_muscle); -1 = none"),
             "load": _a("float32", ["S"], "per-shot load factor (light vs heavy round)"),
+            "suit_covered": _a("bool", ["N"], "skin vertex under the suit (markers may lie there); False on the "
+                               "bare skin (hands, feet, face): soma eval's regions", False),
         },
         {"shots": "shot names in order", "fps": "frame rate (Hz)", "cameras": "camera names",
          "muscle_names": "individual muscle names", "joint_names": "joint names"},

@@ -515,7 +515,7 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
                                      corner_bary=corner_bary, rig=rig, suit=suit, skeleton=skeleton, seed=seed,
                                      attrs=_truth_attrs(rig, muscles, body),
                                      static=_static_truth(corner_face, corner_bary, straddles, marker_muscle,
-                                                          corner_muscle))
+                                                          corner_muscle, allowed))
         preset = replace(preset, shots=())
     elif preset.chunked:
         from soma_cli.synthetic.chunked import write_chunked_shots
@@ -524,7 +524,7 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
             out, preset, body=body, tissue=tissue, faces=faces, corner_face=corner_face, corner_bary=corner_bary,
             rig=rig, suit=suit, skeleton=skeleton, atlas=atlas, atlas_image=atlas_image, seed=seed, workers=workers,
             render=render, attrs=_truth_attrs(rig, muscles, body),
-            static=_static_truth(corner_face, corner_bary, straddles, marker_muscle, corner_muscle),
+            static=_static_truth(corner_face, corner_bary, straddles, marker_muscle, corner_muscle, allowed),
             pose_truth=pose_truth, detections_attrs=_detections_attrs, load_factors=LOAD_FACTORS)
         preset = replace(preset, shots=())
     # the shots' truths are independent: computed in parallel, then written in shot order
@@ -633,6 +633,7 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
             w.write("straddles_seam", straddles)
             w.write("corner_muscle", corner_muscle)
             w.write("marker_muscle", marker_muscle)
+            w.write("suit_covered", allowed)
             w.write("load", np.array([m["load_factor"] for m in shots_meta]))
 
     meta = {
@@ -711,13 +712,11 @@ def _truth_attrs(rig, muscles, body) -> dict:
             "muscle_vertex_offsets": np.cumsum([0] + [len(m.vertices) for m in muscles]).tolist()}
 
 
-def _static_truth(corner_face, corner_bary, straddles, marker_muscle, corner_muscle=None) -> dict:
+def _static_truth(corner_face, corner_bary, straddles, marker_muscle, corner_muscle, suit_covered) -> dict:
     """The truth arrays that do not depend on time."""
-    out = {"corner_face": np.asarray(corner_face).reshape(-1), "corner_bary": np.asarray(corner_bary).reshape(-1, 3),
-           "straddles_seam": straddles, "marker_muscle": marker_muscle}
-    if corner_muscle is not None:
-        out["corner_muscle"] = corner_muscle
-    return out
+    return {"corner_face": np.asarray(corner_face).reshape(-1), "corner_bary": np.asarray(corner_bary).reshape(-1, 3),
+            "straddles_seam": straddles, "marker_muscle": marker_muscle, "corner_muscle": corner_muscle,
+            "suit_covered": np.asarray(suit_covered, bool)}
 
 
 def recording_chunk_frames(n_cameras: int, n_landmarks: int) -> int:
