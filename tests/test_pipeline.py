@@ -80,6 +80,14 @@ def test_pipeline_on_tiny_subject(tiny_subject, pipeline_run):
     assert held[0]["observations"] == held[1]["observations"] > 0 and held[0]["p90_mm"] < held[1]["p90_mm"]
     regions = {(r["method"], r["field"], r["region"]): r for r in report["truth_regions"]}
     assert regions[("soma", "muscle_layer", "suit (<= 10 cm)")]["ratio_to_none"] < 1.0
+    # the truth says which skin the suit covers: its gaps and the bare skin are scored apart; the bare skin,
+    # where no marker can be, stays near the LBS motion (not extrapolated)
+    n_vertices = len(skin)
+    for method in ("soma", "linear"):
+        near, far = (regions[(method, "skin", r)]["vertices"] for r in ("suit (<= 10 cm)", "unmarked (> 10 cm)"))
+        gaps, bare = (regions[(method, "skin", r)] for r in ("suit gaps (covered, > 10 cm)", "bare skin (not covered)"))
+        assert near + far == n_vertices and 0 < gaps["vertices"] <= far and 0 < bare["vertices"] < n_vertices
+        assert 0.8 <= bare["ratio_to_none"] <= 1.2, (method, bare)
     assert all(0 < shot["coverage_pct"] <= 100 for shot in report["shots"])
     assert "MPME" in r.stderr and "LBS" in r.stderr  # the table, last thing on stderr
     import trimesh

@@ -45,7 +45,7 @@ def held_out_mask(config, template) -> "object | None":
 class Template:
     """The canonical arrays in the forms the metrics need, prepared once."""
 
-    def __init__(self, canonical: dict, muscle_names: list[str]):
+    def __init__(self, canonical: dict, muscle_names: list[str], suit_covered=None):
         import numpy as np
 
         from soma_cli.evaluation import metrics
@@ -73,7 +73,7 @@ class Template:
                                                          *self.prisms["skin_muscle"])
         self.lbs_canonical_volume_change = float(rest_skin_muscle[0])
         self.distance = metrics.distance_to_bound_landmarks(canonical)
-        self.regions = region_masks(self.distance)
+        self.regions = region_masks(self.distance, suit_covered)
 
 
     def posed_bind_layers(self, transforms) -> dict:
@@ -91,13 +91,20 @@ class Template:
         return {k: linear_blend_skinning(v, self.torch_weights, pose).numpy() for k, v in self.torch_layers.items()}
 
 
-def region_masks(distance) -> dict:
+def region_masks(distance, suit_covered=None) -> dict:
     """Vertex regions by distance (m) to the nearest bound landmark: (N,) -> {name: (N,) bool}, in report
-    order: the suit region, the unmarked rest, then the DISTANCE_BINS_M bins."""
+    order: the suit region, the unmarked rest, then, where the truth says which skin the suit covers
+    (suit_covered (N,) bool, a synthetic subject's truth store), the suit's own skin in that rest (the gaps
+    between the markers of a sparse suit) and the bare skin (hands, feet, face: no marker can lie there,
+    and soma's fields leave it at the LBS motion), then the DISTANCE_BINS_M bins."""
     import numpy as np
 
-    regions = {f"suit (<= {SUIT_REACH_M * 100:g} cm)": distance <= SUIT_REACH_M,
-               f"unmarked (> {SUIT_REACH_M * 100:g} cm)": distance > SUIT_REACH_M}
+    far = distance > SUIT_REACH_M
+    regions = {f"suit (<= {SUIT_REACH_M * 100:g} cm)": ~far, f"unmarked (> {SUIT_REACH_M * 100:g} cm)": far}
+    if suit_covered is not None:
+        covered = np.asarray(suit_covered, bool)
+        regions[f"suit gaps (covered, > {SUIT_REACH_M * 100:g} cm)"] = covered & far
+        regions["bare skin (not covered)"] = ~covered
     for low, high in zip(DISTANCE_BINS_M[:-1], DISTANCE_BINS_M[1:]):
         name = f"{low * 100:g}-{high * 100:g} cm" if np.isfinite(high) else f"> {low * 100:g} cm"
         regions[name] = (distance > low) & (distance <= high) if low > 0 else distance <= high

@@ -44,8 +44,10 @@ FORMAT_DOC = ("Evaluation report (soma eval)", """
     truth_regions
         with a truth store: the canonical displacement errors over vertex regions, all shots pooled: objects
         shot ("all"), method, architecture, ablation, field (muscle_layer, skin), region ("suit (<= 10 cm)":
-        vertices within 10 cm along the skin of a bound landmark, "unmarked (> 10 cm)" the rest, then bins of
-        that distance), vertices, mean_mm, p90_mm, none_mean_mm (the error of predicting no displacement,
+        vertices within 10 cm along the skin of a bound landmark, "unmarked (> 10 cm)" the rest; where the
+        truth store records the suit's coverage (suit_covered), "suit gaps (covered, > 10 cm)", the suit's
+        own skin in that rest, and "bare skin (not covered)", the hands, feet and face; then bins of the
+        distance), vertices, mean_mm, p90_mm, none_mean_mm (the error of predicting no displacement,
         LBS's) and ratio_to_none (mean_mm / none_mean_mm).
     by_muscle
         with --by-muscle: rows per muscle of the canonical store ("(none)": landmarks under no muscle), all

@@ -102,7 +102,7 @@ def evaluate(model: Path, residuals: List[Path], *, compare: Optional[List[Path]
     from soma_cli.runtime.parallel import absolute, default_workers, run_tasks, runs_here, scheduler_address
 
     methods = [LBS, *labels]
-    template = Template(canonical, list(canonical_store.attrs.get("muscle_names") or []))
+    template = Template(canonical, list(canonical_store.attrs.get("muscle_names") or []), _suit_covered(links))
     want_groups = by_muscle or plots is not None
     if task_frames is None:
         task_frames = max(1, TASK_VERTEX_FRAMES // max(1, template.layers["skin"].shape[0] * len(methods)))
@@ -346,6 +346,20 @@ def _load_quietly(loader, *args):
         return None
 
 
+def _suit_covered(links):
+    """The skin the suit covers, (N,) bool, from the first linked truth store that records it (a synthetic
+    subject's `suit_covered`; its vertex count was checked with the link), else None."""
+    for link in links:
+        if link is not None and "suit_covered" in link.store:
+            covered = link.store.read("suit_covered")
+            n_vertices = link.store["d_musc"].shape[1]
+            if covered.shape != (n_vertices,):
+                raise InputError(f"{link.path}: suit_covered has shape {covered.shape}, its layers {n_vertices} "
+                                 "vertices: the truth store is damaged; make the subject again with soma synth")
+            return covered.astype(bool)
+    return None
+
+
 def _muscle_rows(truth_store, canonical, canonical_store):
     """Rows of the truth's d_muscles for the template's individual-muscle vertices, matched by muscle name,
     or None (with a warning) when they cannot be matched."""
@@ -432,10 +446,11 @@ def _context(setup: EvalSetup) -> _EvalContext:
         from soma_cli.model.checkpoint import load_model
 
         canonical_store = open_store(setup.canonical, "canonical")
-        template = Template(canonical_arrays(canonical_store), list(canonical_store.attrs.get("muscle_names") or []))
         sources = [StoreResiduals(p, canonical_store, setup.chunk_frames) for p in setup.residuals]
         links = [None if t is None else _TruthLink(Path(t[0]), open_store(t[0], "truth"), t[1], t[2], t[3])
                  for t in setup.truth]
+        template = Template(canonical_arrays(canonical_store), list(canonical_store.attrs.get("muscle_names") or []),
+                            _suit_covered(links))
         device = torch_device_of(setup.device)
         loaded = [load_model(p, device=device) for p in setup.models]
         _contexts.clear()                 # one setup at a time: a worker that moves on frees the last one
