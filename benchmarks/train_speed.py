@@ -31,8 +31,9 @@ process keeps the memory it frees for reuse as soma train does (soma_cli.runtime
   its limb recombination) on a fresh model each round, one epoch of two batches, the first untimed.
 Then the parts of an all-energies step, the
 CPU seconds of each energy alone (forward + backward of the objective with only that energy's weights on, on
-fixed displacement fields; E_vol's skin->muscle and muscle->bone pairs apart), and with --profile torch's
-operator profile of one all-energies step.
+fixed displacement fields; E_vol's skin->muscle and muscle->bone pairs apart), with --profile torch's
+operator profile of one all-energies step, and last whether soma train's step (objective and loop) at demo
+size reaches TARGET_RATIO of the networks' speed.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ from soma_cli.model.weights import SOMA_WEIGHTS  # noqa: E402
 from soma_cli.runtime.memory import keep_freed_memory  # noqa: E402
 
 SIZES = {"full": (None, 2310), "demo": (6000, 110)}  # name -> (vertices (None: full), markers), soma synth presets
+TARGET_RATIO = 0.7  # soma train's step at demo size, at least this fraction of the networks' own speed
 RESIDUAL_MM = 5.0
 MISSING = 0.2
 
@@ -283,6 +285,12 @@ def main() -> None:
         print(f"  {label}: {cells}")
     if args.profile:
         print(f"\ntorch profile of one all-energies step, {sizes[0]} size:\n{profile_table}")
+    if "demo" in sizes:  # the learning issue's target, read off the rows above
+        ratios = {name: ratio for label, name, _, _, ratio in rows if label.startswith("demo")}
+        worst = min(ratios["E_total (soma train)"], ratios["training.train (1 epoch)"])
+        print(f"\ndemo size, soma train's step vs the networks alone: objective {ratios['E_total (soma train)']:.2f}x, "
+              f"loop {ratios['training.train (1 epoch)']:.2f}x; target at least {TARGET_RATIO}x: "
+              f"{'met' if worst >= TARGET_RATIO else 'NOT met'}")
 
 
 if __name__ == "__main__":
