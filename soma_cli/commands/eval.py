@@ -123,9 +123,10 @@ def evaluate(
     Coverage: per shot, the paper's coverage, observed bound landmark-frames over bound landmarks x frames.
 
     By region (truth): the muscle-layer and skin errors, all shots pooled, on the suit region (vertices
-    within 10 cm along the skin of a bound landmark), on the unmarked rest, and binned by that distance
-    (0-1, 1-2.5, 2.5-5, 5-10, 10-20, > 20 cm), each beside predicting none (LBS): report field
-    truth_regions, and a table.
+    within 10 cm along the skin of a bound landmark), on the unmarked rest; where the truth store records
+    the suit's coverage (soma synth's suit_covered), on the suit's own skin in that rest (its gaps) and on
+    the bare skin (hands, feet, face); and binned by the distance (0-1, 1-2.5, 2.5-5, 5-10, 10-20, > 20 cm),
+    each beside predicting none (LBS): report field truth_regions, and a table.
 
     Training shots: a residuals store a model was trained on (its recorded path) is refused: scores on it
     measure the fit, not the model (--allow-training-shots scores it anyway).
