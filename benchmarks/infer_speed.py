@@ -21,6 +21,8 @@ round so that a change in the machine's load hits them alike):
 - "reference (compute)": the straightforward formulation soma infer used before: per batch the model, then
   one `body.lbs.linear_blend_skinning` call per layer (the blended transforms computed three times, the
   LBS on (frames, N, 3) memory).
+soma infer keeps the memory it frees for reuse (soma_cli.runtime.memory.keep_freed_memory, a process-wide
+setting): from the first end-to-end row on, every row of this process runs with it, the reference too.
 Each row gives wall seconds and frames/s, and CPU seconds (of this process or the child, all threads) and
 frames per CPU second: on a 2-core machine shared with other work, the wall clock measures the others'
 load as much as soma, while frames per CPU second of one thread is what an idle core would give.
@@ -172,15 +174,12 @@ def reference_predict(model, features, transforms, canonical: dict, batch_size: 
 
 
 def run_infer_command(paths: dict, out: Path, threads: int) -> None:
-    """`soma infer MODEL --motion M --bvh-units m -o OUT --force` in this process (stdout: its manifest line)."""
-    import contextlib
-    import io
+    """`soma infer MODEL --motion M --bvh-units m -o OUT --force` in this process: the one call the command
+    makes, soma_cli.pipeline.infer.infer (its manifest is not printed)."""
+    from soma_cli.pipeline.infer import infer
 
-    from soma_cli.commands.infer import infer
-
-    with contextlib.redirect_stdout(io.StringIO()):
-        infer(model_dir=paths["model"], motion=paths["motion"], bvh_units="m", bind=None, out=out, muscles=False,
-              muscle=None, skeleton_tolerance=0.001, batch_size=128, threads=threads, device="cpu", force=True)
+    infer(paths["model"], paths["motion"], out, bvh_units="m", skeleton_tolerance=0.001, batch_size=128,
+          threads=threads, device="cpu", force=True)
 
 
 def timed(function) -> tuple[float, float]:

@@ -29,6 +29,7 @@ from soma_cli.pipeline.motion import (DEFAULT_BVH_UNITS, DEFAULT_SKELETON_TOLERA
 from soma_cli.runtime import log
 from soma_cli.runtime.devices import DEFAULT_DEVICE, DEVICES
 from soma_cli.runtime.devices import torch_device as torch_device_of
+from soma_cli.runtime.memory import keep_freed_memory
 
 DEFAULT_BATCH = 128
 DEFAULT_THREADS = 1
@@ -91,6 +92,7 @@ def infer(model_dir: Path, motion: Path, out: Path | None = None, *, bind: Path 
     from soma_cli.model.inference import LAYER_KEYS
 
     torch.set_num_threads(threads)
+    keep_freed_memory()
     model, _ = load_model(model_dir, device=torch_device)
 
     # 3. Pose and prediction, one time chunk of `batch_size` frames at a time; a chunk is written by the
