@@ -18,8 +18,8 @@ elementwise operations of E_vol ran 4-6x slower than on memory the process kept.
 to glibc's ceiling (32 MiB on 64-bit) and never trimming keeps the freed blocks for reuse; the cost is that
 the process keeps its peak memory until it exits, which is why only the commands that train or predict
 in steps of whole batches ask for it (soma train, soma infer; measured by benchmarks/train_speed.py and
-benchmarks/infer_speed.py, whose in-process rows then run with it). MALLOC_MMAP_THRESHOLD_ or MALLOC_TRIM_THRESHOLD_ set in the
-environment is the user's choice and is kept.
+benchmarks/infer_speed.py, whose in-process rows then run with it). MALLOC_MMAP_THRESHOLD_ or
+MALLOC_TRIM_THRESHOLD_ set in the environment is the user's choice and is kept.
 
 `workers_within_memory(workers, bytes_per_worker)`: the worker count a stage may start without running the
 machine out of memory, from the stage's estimate of one worker's peak (e.g. capture.tracks.chunk_memory_bytes)

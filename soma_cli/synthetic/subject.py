@@ -505,6 +505,7 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
     protocol = {s.name: s for s in PROTOCOL}
     loads = LOAD_FACTORS
     corner_muscle, marker_muscle = _marker_muscles(muscles, corner_face, len(faces))
+    static = _static_truth(corner_face, corner_bary, straddles, marker_muscle, corner_muscle, allowed)
     shots_meta, arrays = [], {k: [] for k in ("landmarks", "residuals", "visible", "corners2d", "side", "angle",
                                                "pose6d", "root", "d_musc", "d_skin", "d_muscles",
                                                *(f"part_{name}" for name in tissue_model.PARTS))}
@@ -514,8 +515,7 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
         shots_meta = write_recording(out, minutes, body=body, tissue=tissue, faces=faces, corner_face=corner_face,
                                      corner_bary=corner_bary, rig=rig, suit=suit, skeleton=skeleton, seed=seed,
                                      attrs=_truth_attrs(rig, muscles, body),
-                                     static=_static_truth(corner_face, corner_bary, straddles, marker_muscle,
-                                                          corner_muscle, allowed))
+                                     static=static)
         preset = replace(preset, shots=())
     elif preset.chunked:
         from soma_cli.synthetic.chunked import write_chunked_shots
@@ -524,7 +524,7 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
             out, preset, body=body, tissue=tissue, faces=faces, corner_face=corner_face, corner_bary=corner_bary,
             rig=rig, suit=suit, skeleton=skeleton, atlas=atlas, atlas_image=atlas_image, seed=seed, workers=workers,
             render=render, attrs=_truth_attrs(rig, muscles, body),
-            static=_static_truth(corner_face, corner_bary, straddles, marker_muscle, corner_muscle, allowed),
+            static=static,
             pose_truth=pose_truth, detections_attrs=_detections_attrs, load_factors=LOAD_FACTORS)
         preset = replace(preset, shots=())
     # the shots' truths are independent: computed in parallel, then written in shot order
@@ -628,12 +628,8 @@ def build_subject(out: Path, preset: Preset, *, seed: int = 0, workers: int = 1,
                 w.write(f"part_{name}", part, chunks=(chunk_t, N, 3))
                 sizes.append(tissue_model.part_sizes({name: part}, corner_face, corner_bary, faces))
             w.attrs["parts"] = tissue_model.combine_part_sizes(sizes)
-            w.write("corner_face", corner_face.reshape(-1))
-            w.write("corner_bary", corner_bary.reshape(-1, 3))
-            w.write("straddles_seam", straddles)
-            w.write("corner_muscle", corner_muscle)
-            w.write("marker_muscle", marker_muscle)
-            w.write("suit_covered", allowed)
+            for name, value in static.items():
+                w.write(name, value)
             w.write("load", np.array([m["load_factor"] for m in shots_meta]))
 
     meta = {
